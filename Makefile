@@ -1,0 +1,34 @@
+# The two commands: `make demo` and `make test`. Both bootstrap (.venv, wheels, colcon build) idempotently.
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+ENV := . scripts/env.sh &&
+PYTEST_ARGS ?=
+
+.PHONY: help bootstrap test lint demo bench reproduce clean
+
+help:
+	@echo "make demo       live simulated team + monitor + recording + analysis (bootstraps first)"
+	@echo "make test       ruff + the whole pytest suite (bootstraps first)"
+	@echo "make bench      benchmarks, printing ratios against baselines measured in the same run"
+	@echo "make reproduce  the paper's SND tables on the navigation scenario"
+
+bootstrap:
+	@bash scripts/bootstrap.sh
+
+lint: bootstrap
+	@$(ENV) ruff check .
+
+test: bootstrap lint
+	@$(ENV) python -m pytest -q -p no:cacheprovider $(PYTEST_ARGS)
+
+demo: bootstrap
+	@$(ENV) demo
+
+reproduce: bootstrap
+	@$(ENV) reproduce
+
+bench: bootstrap
+	@$(ENV) python bench/run_all.py
+
+clean:
+	rm -rf build install log

@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# Idempotent set-up: .venv with the pinned wheel set, then a colcon build of the workspace.
+# A second run with nothing changed is a fast no-op (stamp files hold hashes of the inputs).
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$root"
+PYTHON="${PYTHON:-python3.11}"
+command -v "$PYTHON" >/dev/null || PYTHON=python3
+
+hash_of() { cat "$@" 2>/dev/null | sha256sum | cut -d' ' -f1; }
+
+# 1. virtualenv + wheels
+venv_hash=$(hash_of requirements.txt constraints.txt)
+if [ ! -x .venv/bin/python ]; then
+  echo "[bootstrap] creating .venv with $PYTHON"
+  "$PYTHON" -m venv .venv
+fi
+if [ "$(cat .venv/.snd-installed 2>/dev/null)" != "$venv_hash" ]; then
+  echo "[bootstrap] installing wheels (requirements.txt, pinned by constraints.txt)"
+  start=$(date +%s)
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check \
+      -r requirements.txt -c constraints.txt
+  echo "$venv_hash" > .venv/.snd-installed
+  echo "[bootstrap] wheels installed in $(( $(date +%s) - start )) s"
+fi
+
+# 2. colcon build (snd_msgs from msg_defs/, snd_monitor from the root)
+export VIRTUAL_ENV="$root/.venv" PATH="$root/.venv/bin:$PATH"
+export AMENT_PREFIX_PATH="$VIRTUAL_ENV" CMAKE_PREFIX_PATH="$VIRTUAL_ENV"
+unset PYTHONPATH COLCON_PREFIX_PATH
+build_inputs=(setup.py setup.cfg package.xml resource/snd_monitor msg_defs/CMakeLists.txt msg_defs/package.xml
+              msg_defs/msg/*.msg launch/* config/*)
+build_hash=$( (printf '%s\n' "${build_inputs[@]}"; hash_of "${build_inputs[@]}"; echo "$venv_hash") | sha256sum | cut -d' ' -f1)
+if [ "$(cat install/.snd-built 2>/dev/null)" != "$build_hash" ]; then
+  echo "[bootstrap] colcon build"
+  start=$(date +%s)
+  .venv/bin/colcon --log-base log build --base-paths . msg_defs --symlink-install \
+      --event-handlers console_cohesion- summary+ \
+      --cmake-args -DPython3_EXECUTABLE="$root/.venv/bin/python" -DBUILD_TESTING=OFF \
+      > log/colcon-build.txt 2>&1 || { mkdir -p log; cat log/colcon-build.txt; echo "[bootstrap] colcon build FAILED" >&2; exit 1; }
+  echo "$build_hash" > install/.snd-built
+  echo "[bootstrap] colcon build done in $(( $(date +%s) - start )) s"
+fi

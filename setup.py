@@ -1,0 +1,38 @@
+"""ament_python package snd_monitor: installs the Python packages snd_monitor and sim_bridge and the executables
+into lib/snd_monitor/, where `ros2 run snd_monitor <exe>` looks."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "snd_monitor"
+
+# executable name -> module:function. One place for the list; test/test_install.py checks each is installed.
+EXECUTABLES = {
+    "policy_node": "snd_monitor.policy_node:main",
+    "monitor": "snd_monitor.monitor_node:main",
+    "sim_bridge": "sim_bridge.bridge_node:main",
+    "analyze": "snd_monitor.analyze:main",
+    "record": "snd_monitor.record:main",
+    "demo": "snd_monitor.demo:main",
+    "reproduce": "snd_monitor.reproduce:main",
+}
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*", "bench", "scripts"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="snd_monitor developers",
+    maintainer_email="snd-monitor@robotics-lab.org",
+    description="System Neural Diversity monitor for ROS 2 robot teams",
+    license="MIT",
+    entry_points={"console_scripts": [f"{name} = {target}" for name, target in EXECUTABLES.items()]},
+)
