@@ -18,8 +18,10 @@ fi
 if [ "$(cat .venv/.snd-installed 2>/dev/null)" != "$venv_hash" ]; then
   echo "[bootstrap] installing wheels (requirements.txt, pinned by constraints.txt)"
   start=$(date +%s)
+  # (pip warns once per package about this machine's empty extra index folders; those lines are dropped)
   .venv/bin/python -m pip install --quiet --disable-pip-version-check \
-      -r requirements.txt -c constraints.txt
+      -r requirements.txt -c constraints.txt 2>&1 | grep -v "is neither a file nor a directory" || true
+  .venv/bin/python -c "import torch, rclpy, pymunk, rosbags" || { echo "[bootstrap] wheel install FAILED" >&2; exit 1; }
   echo "$venv_hash" > .venv/.snd-installed
   echo "[bootstrap] wheels installed in $(( $(date +%s) - start )) s"
 fi
@@ -33,11 +35,12 @@ build_inputs=(setup.py setup.cfg package.xml resource/snd_monitor msg_defs/CMake
 build_hash=$( (printf '%s\n' "${build_inputs[@]}"; hash_of "${build_inputs[@]}"; echo "$venv_hash") | sha256sum | cut -d' ' -f1)
 if [ "$(cat install/.snd-built 2>/dev/null)" != "$build_hash" ]; then
   echo "[bootstrap] colcon build"
+  mkdir -p log
   start=$(date +%s)
   .venv/bin/colcon --log-base log build --base-paths . msg_defs --symlink-install \
       --event-handlers console_cohesion- summary+ \
       --cmake-args -DPython3_EXECUTABLE="$root/.venv/bin/python" -DBUILD_TESTING=OFF \
-      > log/colcon-build.txt 2>&1 || { mkdir -p log; cat log/colcon-build.txt; echo "[bootstrap] colcon build FAILED" >&2; exit 1; }
+      > log/colcon-build.txt 2>&1 || { cat log/colcon-build.txt; echo "[bootstrap] colcon build FAILED" >&2; exit 1; }
   echo "$build_hash" > install/.snd-built
   echo "[bootstrap] colcon build done in $(( $(date +%s) - start )) s"
 fi

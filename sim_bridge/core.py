@@ -1,0 +1,217 @@
+"""Shared machinery of the pymunk scenarios: base class, VMAS-style step helpers, geometry and a PID.
+
+Conventions (scenarios.md, "Conventions"): world frame x = east, y = north, metres; angles counter-clockwise
+from +x in rad; ``dt`` is the env step (0.1 s everywhere), ``substeps`` the physics substeps per env step.
+
+VMAS step pipeline reproduced here (scenarios.md §1.1): the action force is computed once per env step and held
+over all substeps; drag multiplies v and omega by (1 - drag) once per env step, before the first substep;
+pymunk integrates with semi-implicit Euler like VMAS.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pymunk
+
+# pymunk collision categories (bit masks) used by every scenario.
+CAT_WALL = 0b0001
+CAT_AGENT = 0b0010
+CAT_ROD = 0b0100
+CAT_PAYLOAD = 0b1000
+ALL_CATS = 0xFFFFFFFF
+
+
+def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
+    """Wrap an angle (rad) to [-pi, pi)."""
+    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi if isinstance(a, np.ndarray) else (
+        (a + math.pi) % (2 * math.pi) - math.pi
+    )
+
+
+def line_angle_dist(a: float, b: float) -> float:
+    """Distance between two undirected line angles (rad), in [0, pi/2] (VMAS get_line_angle_dist_0_180)."""
+    d = (a - b) % math.pi
+    return min(d, math.pi - d)
+
+
+class PIDVelocityController:
+    """VMAS VelocityController, "standard" form (scenarios.md §5.3).
+
+    e = a - v; I <- clamp(I + dt*e, +-I_max); D = T_d (e - e_prev)/dt; F = m K (e + I/T_i + D), clamped per
+    component to +-f_max. I_max = 0.5 f_max T_i / (dt K). Arrays are [n_agents, 2].
+    """
+
+    def __init__(self, n: int, mass: np.ndarray, dt: float, f_max: float,
+                 gain: float = 1.5, t_i: float = 0.6, t_d: float = 0.002):
+        self.mass = np.asarray(mass, dtype=float).reshape(n, 1)
+        self.dt, self.f_max, self.k, self.t_i, self.t_d = dt, f_max, gain, t_i, t_d
+        self.i_max = 0.5 * f_max * t_i / (dt * gain)
+        self.integral = np.zeros((n, 2))
+        self.prev_err = np.zeros((n, 2))
+
+    def reset(self) -> None:
+        self.integral[:] = 0.0
+        self.prev_err[:] = 0.0
+
+    def force(self, desired_vel: np.ndarray, vel: np.ndarray) -> np.ndarray:
+        err = desired_vel - vel
+        self.integral = np.clip(self.integral + self.dt * err, -self.i_max, self.i_max)
+        deriv = self.t_d * (err - self.prev_err) / self.dt
+        self.prev_err = err.copy()
+        f = self.mass * self.k * (err + self.integral / self.t_i + deriv)
+        return np.clip(f, -self.f_max, self.f_max)
+
+
+class Scenario:
+    """Base class of every scenario. Subclasses implement ``_build`` (bodies/spawn), ``_apply_actions``,
+    ``_observe``, ``_reward_and_done``, ``state`` and ``render_primitives``.
+
+    Common constructor kwargs (all scalars, usable as ROS parameters):
+      seed: int | None -- default seed used by reset() when none is given.
+      obs_noise: float -- delta >= 0; every observation element gets i.i.d. U[-delta, delta] noise drawn from a
+        separate RNG, so noise never changes the physics (paper sec. Asym. Payload, resilience test).
+      max_steps: int -- truncation horizon (env steps).
+    """
+
+    name = "base"
+    n_agents: int
+    obs_dim: int
+    act_dim: int
+    act_low: float = -1.0
+    act_high: float = 1.0
+    dt: float = 0.1
+    substeps: int = 1
+    drag: float = 0.25
+    obs_layout: list[tuple[str, int, int]] = []
+    action_doc: str = ""
+
+    def __init__(self, seed: int | None = None, obs_noise: float = 0.0, max_steps: int = 100):
+        if obs_noise < 0 or not math.isfinite(obs_noise):
+            raise ValueError(f"obs_noise must be a finite value >= 0, got {obs_noise}")
+        if int(max_steps) < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        self.obs_noise = float(obs_noise)
+        self.max_steps = int(max_steps)
+        self.default_seed = seed
+        self.rng = np.random.default_rng(seed)
+        self.noise_rng = np.random.default_rng(None if seed is None else seed + 7919)
+        self.step_count = 0
+        self.done = False
+        self.space: pymunk.Space | None = None
+        self.last_reward = 0.0
+
+    # ----------------------------------------------------------------------------------------------- life cycle
+    def reset(self, seed: int | None = None) -> None:
+        """Rebuild the pymunk space from scratch (no solver warm-start carries over: determinism)."""
+        if seed is None and self.space is None:
+            seed = self.default_seed
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+            self.noise_rng = np.random.default_rng(seed + 7919)
+        self.step_count = 0
+        self.done = False
+        self.last_reward = 0.0
+        self.space = pymunk.Space()
+        self.space.gravity = (0.0, 0.0)
+        self.space.damping = 1.0
+        self.space.iterations = 20
+        self._build()
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, bool, bool, dict[str, Any]]:
+        """Advance one env step. actions: [n_agents, act_dim] already clipped to the action box.
+
+        Returns (rewards [n_agents], terminated, truncated, info)."""
+        if self.space is None:
+            raise RuntimeError("call reset() before step()")
+        actions = np.asarray(actions, dtype=float).reshape(self.n_agents, self.act_dim)
+        if not np.all(np.isfinite(actions)):
+            raise ValueError("actions contain NaN or inf")
+        actions = np.clip(actions, self.act_low, self.act_high)
+        self._pre_physics(actions)
+        self._apply_drag()
+        sub_dt = self.dt / self.substeps
+        for _ in range(self.substeps):
+            self._apply_actions(actions)
+            self.space.step(sub_dt)
+            self._post_substep()
+        self.step_count += 1
+        rewards, terminated, info = self._reward_and_done()
+        truncated = (not terminated) and self.step_count >= self.max_steps
+        self.done = bool(terminated or truncated)
+        self.last_reward = float(np.mean(rewards))
+        info = dict(info, step=self.step_count, success=bool(self.success))
+        return rewards, bool(terminated), bool(truncated), info
+
+    def observations(self) -> np.ndarray:
+        """Observations [n_agents, obs_dim] float32, with the obs_noise option applied."""
+        obs = self.clean_observations()
+        if self.obs_noise > 0:
+            obs = obs + self.noise_rng.uniform(-self.obs_noise, self.obs_noise, size=obs.shape)
+        return obs.astype(np.float32)
+
+    def clean_observations(self) -> np.ndarray:
+        """Noise-free observations [n_agents, obs_dim] float64."""
+        return self._observe()
+
+    # --------------------------------------------------------------------------------------------- hooks
+    def _build(self) -> None:
+        raise NotImplementedError
+
+    def _pre_physics(self, actions: np.ndarray) -> None:
+        """Compute per-step held forces (process_action in VMAS)."""
+
+    def _apply_actions(self, actions: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _post_substep(self) -> None:
+        pass
+
+    def _observe(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _reward_and_done(self) -> tuple[np.ndarray, bool, dict[str, Any]]:
+        raise NotImplementedError
+
+    @property
+    def success(self) -> bool:
+        return False
+
+    def state(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def render_primitives(self) -> tuple[tuple[float, float, float, float], list[tuple]]:
+        """(world bounds (xmin, xmax, ymin, ymax), list of primitives) for sim_bridge.render."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------------------------------- helpers
+    def dynamic_bodies(self) -> list[pymunk.Body]:
+        return [b for b in self.space.bodies if b.body_type == pymunk.Body.DYNAMIC]
+
+    def _apply_drag(self) -> None:
+        """VMAS drag: v <- v (1 - drag), omega <- omega (1 - drag), once per env step (scenarios.md §1.1)."""
+        if self.drag == 0:
+            return
+        k = 1.0 - self.drag
+        for b in self.dynamic_bodies():
+            b.velocity = b.velocity * k
+            b.angular_velocity = b.angular_velocity * k
+
+    @staticmethod
+    def _body_state(b: pymunk.Body) -> dict[str, Any]:
+        return {
+            "position": np.array(b.position, dtype=float),
+            "velocity": np.array(b.velocity, dtype=float),
+            "heading": float(b.angle),
+            "angular_velocity": float(b.angular_velocity),
+        }
+
+    @staticmethod
+    def _layout_check(layout: list[tuple[str, int, int]], dim: int) -> None:
+        pos = 0
+        for _, a, b in layout:
+            assert a == pos and b > a, layout
+            pos = b
+        assert pos == dim, (layout, dim)

@@ -1,0 +1,69 @@
+"""After the colcon build, every executable sits where `ros2 run` looks (ament index prefix + lib/<pkg>/), and
+starts: it answers --help (argparse tools) or shuts down cleanly on SIGINT (nodes)."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from ros_helpers import REPO, Proc, executable, require_workspace, ros_env
+
+
+def declared_executables() -> dict[str, str]:
+    """The EXECUTABLES table of setup.py, read without running setup.py."""
+    tree = ast.parse((REPO / "setup.py").read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", "") == "EXECUTABLES":
+            return ast.literal_eval(node.value)
+    raise AssertionError("EXECUTABLES not found in setup.py")
+
+
+CLI_TOOLS = {"analyze", "record", "demo", "reproduce"}
+NODES = {"policy_node", "monitor", "sim_bridge"}
+
+
+def test_every_declared_executable_is_a_cli_tool_or_a_node():
+    assert set(declared_executables()) == CLI_TOOLS | NODES
+
+
+def test_package_is_registered_in_the_ament_index():
+    require_workspace()
+    from ament_index_python.packages import get_package_share_directory
+
+    share = Path(get_package_share_directory("snd_monitor"))
+    assert (share / "package.xml").is_file()
+    assert list((share / "launch").glob("*.launch.py")), "launch files not installed"
+    assert list((share / "config").glob("*.yaml")), "config files not installed"
+    assert (Path(get_package_share_directory("snd_msgs")) / "msg" / "SystemDiversity.msg").is_file()
+
+
+@pytest.mark.parametrize("name", sorted(CLI_TOOLS))
+def test_cli_tool_answers_help(name):
+    require_workspace()
+    out = subprocess.run([str(executable(name)), "--help"], env=ros_env(), capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "usage" in out.stdout.lower()
+
+
+@pytest.mark.parametrize("name", sorted(NODES))
+def test_node_starts_and_stops_cleanly_on_sigint(name, tmp_path):
+    require_workspace()
+    args = [executable(name)]
+    if name == "policy_node":
+        from sim_bridge.policies import export_reference_policies
+
+        policy = export_reference_policies("navigation", "heterogeneous", tmp_path, n_agents=2)[0]
+        args += ["--ros-args", "-p", "agent_id:=agent_0", "-p", f"policy:={policy}", "-p", "team:=['agent_1']"]
+    proc = Proc(args, log=tmp_path / f"{name}.log")
+    try:
+        time.sleep(4.0)
+        assert proc.popen.poll() is None, f"{name} died at startup:\n{proc.output()}"
+        code = proc.interrupt(timeout=15)
+        assert code in (0, -2, 130), f"{name} exit code {code}:\n{proc.output()}"
+        assert "Traceback" not in proc.output(), proc.output()
+    finally:
+        proc.stop()
