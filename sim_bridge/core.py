@@ -3,7 +3,8 @@
 Conventions (scenarios.md, "Conventions"): world frame x = east, y = north, metres; angles counter-clockwise
 from +x in rad; ``dt`` is the env step (0.1 s everywhere), ``substeps`` the physics substeps per env step.
 
-VMAS step pipeline reproduced here (scenarios.md §1.1): the action force is computed once per env step and held
+VMAS step pipeline reproduced here (scenarios.md §1.1): the action force is computed once per env step and
+held
 over all substeps; drag multiplies v and omega by (1 - drag) once per env step, before the first substep;
 pymunk integrates with semi-implicit Euler like VMAS.
 """
@@ -26,8 +27,10 @@ ALL_CATS = 0xFFFFFFFF
 
 def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
     """Wrap an angle (rad) to [-pi, pi)."""
-    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi if isinstance(a, np.ndarray) else (
-        (a + math.pi) % (2 * math.pi) - math.pi
+    return (
+        (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
+        if isinstance(a, np.ndarray)
+        else ((a + math.pi) % (2 * math.pi) - math.pi)
     )
 
 
@@ -44,8 +47,16 @@ class PIDVelocityController:
     component to +-f_max. I_max = 0.5 f_max T_i / (dt K). Arrays are [n_agents, 2].
     """
 
-    def __init__(self, n: int, mass: np.ndarray, dt: float, f_max: float,
-                 gain: float = 1.5, t_i: float = 0.6, t_d: float = 0.002):
+    def __init__(
+        self,
+        n: int,
+        mass: np.ndarray,
+        dt: float,
+        f_max: float,
+        gain: float = 1.5,
+        t_i: float = 0.6,
+        t_d: float = 0.002,
+    ):
         self.mass = np.asarray(mass, dtype=float).reshape(n, 1)
         self.dt, self.f_max, self.k, self.t_i, self.t_d = dt, f_max, gain, t_i, t_d
         self.i_max = 0.5 * f_max * t_i / (dt * gain)
@@ -71,7 +82,8 @@ class Scenario:
 
     Common constructor kwargs (all scalars, usable as ROS parameters):
       seed: int | None -- default seed used by reset() when none is given.
-      obs_noise: float -- delta >= 0; every observation element gets i.i.d. U[-delta, delta] noise drawn from a
+      obs_noise: float -- delta >= 0; every observation element gets i.i.d. U[-delta, delta] noise drawn from
+        a
         separate RNG, so noise never changes the physics (paper sec. Asym. Payload, resilience test).
       max_steps: int -- truncation horizon (env steps).
     """
@@ -85,6 +97,7 @@ class Scenario:
     dt: float = 0.1
     substeps: int = 1
     drag: float = 0.25
+    v_range: float | None = None  # per-component velocity clamp (m/s), VMAS v_range
     obs_layout: list[tuple[str, int, int]] = []
     action_doc: str = ""
 
@@ -103,7 +116,7 @@ class Scenario:
         self.space: pymunk.Space | None = None
         self.last_reward = 0.0
 
-    # ----------------------------------------------------------------------------------------------- life cycle
+    # ------------------------------------------------------------------------------------------ life cycle
     def reset(self, seed: int | None = None) -> None:
         """Rebuild the pymunk space from scratch (no solver warm-start carries over: determinism)."""
         if seed is None and self.space is None:
@@ -133,8 +146,10 @@ class Scenario:
         self._pre_physics(actions)
         self._apply_drag()
         sub_dt = self.dt / self.substeps
+        bodies = self.dynamic_bodies()
         for _ in range(self.substeps):
             self._apply_actions(actions)
+            self._integrate_velocities(bodies, sub_dt)
             self.space.step(sub_dt)
             self._post_substep()
         self.step_count += 1
@@ -198,6 +213,26 @@ class Scenario:
         for b in self.dynamic_bodies():
             b.velocity = b.velocity * k
             b.angular_velocity = b.angular_velocity * k
+
+    def _integrate_velocities(self, bodies: list[pymunk.Body], sub_dt: float) -> None:
+        """VMAS order within a substep: v <- v + F/m delta (then the v_range clamp), *then* x <- x + v delta.
+
+        pymunk's own step moves positions with the old velocity before integrating forces, so we integrate
+        the held forces here and hand pymunk zero forces; its step then moves x with the new v and applies
+        joint/contact impulses."""
+        vr = self.v_range
+        for b in bodies:
+            f, m = b.force, b.mass
+            vx, vy = b.velocity
+            vx += f.x / m * sub_dt
+            vy += f.y / m * sub_dt
+            if vr is not None:
+                vx, vy = min(max(vx, -vr), vr), min(max(vy, -vr), vr)
+            b.velocity = (vx, vy)
+            if b.torque != 0.0:
+                b.angular_velocity = b.angular_velocity + b.torque / b.moment * sub_dt
+            b.force = (0.0, 0.0)
+            b.torque = 0.0
 
     @staticmethod
     def _body_state(b: pymunk.Body) -> dict[str, Any]:

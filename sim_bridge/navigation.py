@@ -54,9 +54,17 @@ class Navigation(Scenario):
     goal_radius = 0.05
     action_doc = "2-D force [N], each component in [-1, 1]"
 
-    def __init__(self, n_agents: int = 4, agents_with_same_goal: int = 1, goal_groups: int = 0,
-                 collisions: bool = False, goal_clearance: float = 0.0, max_steps: int = 100,
-                 obs_noise: float = 0.0, seed: int | None = None):
+    def __init__(
+        self,
+        n_agents: int = 4,
+        agents_with_same_goal: int = 1,
+        goal_groups: int = 0,
+        collisions: bool = False,
+        goal_clearance: float = 0.0,
+        max_steps: int = 100,
+        obs_noise: float = 0.0,
+        seed: int | None = None,
+    ):
         super().__init__(seed=seed, obs_noise=obs_noise, max_steps=max_steps)
         n = int(n_agents)
         if n < 1:
@@ -119,7 +127,7 @@ class Navigation(Scenario):
         self._prev_dist = self._goal_dists()
 
     def _apply_actions(self, actions: np.ndarray) -> None:
-        for b, u in zip(self.bodies, actions):
+        for b, u in zip(self.bodies, actions, strict=True):
             b.force = (float(u[0]), float(u[1]))
 
     # ----------------------------------------------------------------------------------------- task terms
@@ -174,11 +182,20 @@ class Navigation(Scenario):
         for j, g in enumerate(self.goals):
             prims.append(("circle", g[0], g[1], self.goal_radius, ("goal", j), False))
         for i, b in enumerate(self.bodies):
-            prims.append(("circle", b.position.x, b.position.y, self.agent_radius,
-                          ("goal", int(self.goal_of_agent[i])), True))
+            prims.append(
+                (
+                    "circle",
+                    b.position.x,
+                    b.position.y,
+                    self.agent_radius,
+                    ("goal", int(self.goal_of_agent[i])),
+                    True,
+                )
+            )
             g = self.goals[self.goal_of_agent[i]]
-            prims.append(("line", b.position.x, b.position.y, g[0], g[1], ("goal", int(self.goal_of_agent[i])),
-                          1))
+            prims.append(
+                ("line", b.position.x, b.position.y, g[0], g[1], ("goal", int(self.goal_of_agent[i])), 1)
+            )
         return (-1.3, 1.3, -1.3, 1.3), prims
 
 

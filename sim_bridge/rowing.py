@@ -18,8 +18,9 @@ the physics (state["heading_wrapped"] is).
 Observation (identical for every agent; no side/index is observed), float32, unitless:
   [0] cos(theta - theta_g)   [1] cos theta   [2] sin theta   [3] cos theta_g   [4] sin theta_g
 Action: push a_i in [-1, 1] (dimensionless; N per unit after the 2/n scaling).
-Reward (shared): sparse (default) 1 on every step with cos(theta - theta_g) > 0.95 (|err| < 18.2 deg); the goal
-theta_g is then re-drawn from U[-pi, pi) in the same step, and the returned observation shows the new goal.
+Reward (shared): sparse (default) 1 on every step with cos(theta - theta_g) > 0.95 (|err| < 18.2 deg); the
+goal theta_g is then re-drawn from U[-pi, pi) in the same step, and the returned observation shows the new
+goal.
 Dense option (sparse_rewards=0): Phi(t-1) - Phi(t) with Phi = -cos(theta - theta_g).
 Termination: none; truncation at max_steps (200; the paper's horizon is unknown, scenarios.md §9.8).
 success (episode): at least ``success_goals`` (3) goal headings reached.
@@ -45,13 +46,29 @@ class Rowing(Scenario):
     substeps = 25
     drag = 0.25
     lever_arm = 0.1
-    obs_layout = [("cos_heading_error", 0, 1), ("cos_heading", 1, 2), ("sin_heading", 2, 3),
-                  ("cos_goal_heading", 3, 4), ("sin_goal_heading", 4, 5)]
-    action_doc = "1-D push in [-1, 1] along the boat heading; left rowers turn clockwise, right counter-clockwise"
+    obs_layout = [
+        ("cos_heading_error", 0, 1),
+        ("cos_heading", 1, 2),
+        ("sin_heading", 2, 3),
+        ("cos_goal_heading", 3, 4),
+        ("sin_goal_heading", 4, 5),
+    ]
+    action_doc = (
+        "1-D push in [-1, 1] along the boat heading; left rowers turn clockwise, right counter-clockwise"
+    )
 
-    def __init__(self, n_agents: int = 4, boat_mass: float = 100.0, boat_radius: float = 0.05,
-                 sparse_rewards: bool = True, min_rot_dist: float = 0.95, success_goals: int = 3,
-                 max_steps: int = 200, obs_noise: float = 0.0, seed: int | None = None):
+    def __init__(
+        self,
+        n_agents: int = 4,
+        boat_mass: float = 100.0,
+        boat_radius: float = 0.05,
+        sparse_rewards: bool = True,
+        min_rot_dist: float = 0.95,
+        success_goals: int = 3,
+        max_steps: int = 200,
+        obs_noise: float = 0.0,
+        seed: int | None = None,
+    ):
         super().__init__(seed=seed, obs_noise=obs_noise, max_steps=max_steps)
         n = int(n_agents)
         if n < 2 or n % 2:
@@ -151,8 +168,13 @@ class Rowing(Scenario):
         fwd = np.array([math.cos(th), math.sin(th)])
         left = np.array([-math.sin(th), math.cos(th)])
         hl, hw = 0.6, 0.18
-        hull = [tuple(hl * fwd), tuple(0.5 * hl * fwd + hw * left), tuple(-hl * fwd + hw * left),
-                tuple(-hl * fwd - hw * left), tuple(0.5 * hl * fwd - hw * left)]
+        hull = [
+            tuple(hl * fwd),
+            tuple(0.5 * hl * fwd + hw * left),
+            tuple(-hl * fwd + hw * left),
+            tuple(-hl * fwd - hw * left),
+            tuple(0.5 * hl * fwd - hw * left),
+        ]
         prims: list[tuple] = [("polygon", hull, "boat")]
         g = np.array([math.cos(self.goal_heading), math.sin(self.goal_heading)])
         prims.append(("arrow", 0.0, 0.0, 0.9 * g[0], 0.9 * g[1], "goal_heading"))

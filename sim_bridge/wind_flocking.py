@@ -73,8 +73,14 @@ class WindFlocking(Scenario):
     obs_layout = [("pos", 0, 2), ("vel", 2, 4), ("other_pos_minus_pos", 4, 6), ("other_vel_minus_vel", 6, 8)]
     action_doc = "desired velocity [m/s], each component in [-0.5, 0.5]"
 
-    def __init__(self, wind: float = 2.0, max_steps: int = 200, success_window: int = 50,
-                 obs_noise: float = 0.0, seed: int | None = None):
+    def __init__(
+        self,
+        wind: float = 2.0,
+        max_steps: int = 200,
+        success_window: int = 50,
+        obs_noise: float = 0.0,
+        seed: int | None = None,
+    ):
         super().__init__(seed=seed, obs_noise=obs_noise, max_steps=max_steps)
         self.set_wind(wind)
         self.success_window = int(success_window)
@@ -96,6 +102,15 @@ class WindFlocking(Scenario):
         """Per-agent wind acceleration [2, 2] (m/s^2) used by the next physics step."""
         return np.array([[0.0, -self.wind * self.f_shield], [0.0, -self.wind]])
 
+    def set_positions(self, positions: np.ndarray) -> None:
+        """Teleport both agents to positions [2, 2] (m) at rest and refresh the shielding factor."""
+        p = np.asarray(positions, dtype=float).reshape(2, 2)
+        for b, q in zip(self.bodies, p, strict=True):
+            b.position = (float(q[0]), float(q[1]))
+            b.velocity = (0.0, 0.0)
+        self.f_shield = shield_factor(p[0], p[1])
+        self._phi = self._potentials()
+
     # --------------------------------------------------------------------------------------------- physics
     def _build(self) -> None:
         phi0 = self.rng.uniform(-math.pi / 8, math.pi / 8)
@@ -107,7 +122,6 @@ class WindFlocking(Scenario):
             r = self.radii[i]
             b = pymunk.Body(self.mass, pymunk.moment_for_circle(self.mass, 0, r))
             b.position = tuple(spawn[order[i]])
-            b.velocity_func = self._clamped_velocity
             s = pymunk.Circle(b, r)
             s.elasticity, s.friction = 0.0, 0.0
             s.filter = pymunk.ShapeFilter(categories=CAT_AGENT, mask=CAT_AGENT)
@@ -117,11 +131,6 @@ class WindFlocking(Scenario):
         self.f_shield = shield_factor(self.positions()[0], self.positions()[1])
         self._phi = self._potentials()
         self._hist: deque = deque(maxlen=self.success_window)
-
-    def _clamped_velocity(self, body, gravity, damping, dt):
-        pymunk.Body.update_velocity(body, gravity, damping, dt)
-        vx, vy = body.velocity
-        body.velocity = (min(max(vx, -self.v_range), self.v_range), min(max(vy, -self.v_range), self.v_range))
 
     def _pre_physics(self, actions: np.ndarray) -> None:
         self._held_force = self.pid.force(actions, self.velocities())
@@ -168,8 +177,13 @@ class WindFlocking(Scenario):
         r = float(np.sum(delta))
         self._hist.append((phi[0], phi[1], self.f_shield))
         h = np.array(self._hist)
-        info = {"dist_error": phi[0], "vel_error": phi[1], "shield_factor": self.f_shield,
-                "mean_shield_factor": float(h[:, 2].mean()), "reward_terms": delta.copy()}
+        info = {
+            "dist_error": phi[0],
+            "vel_error": phi[1],
+            "shield_factor": self.f_shield,
+            "mean_shield_factor": float(h[:, 2].mean()),
+            "reward_terms": delta.copy(),
+        }
         return np.full(2, r), False, info
 
     @property
@@ -197,9 +211,16 @@ class WindFlocking(Scenario):
         prims: list[tuple] = [("line", p[0, 0], p[0, 1], p[1, 0], p[1, 1], "link", 1)]
         prims.append(("circle", p[0, 0], p[0, 1], self.radii[0], ("agent", 0), True))
         tri_r = self.radii[1] * 1.6
-        prims.append(("polygon", [(p[1, 0] + tri_r * math.cos(a), p[1, 1] + tri_r * math.sin(a))
-                                  for a in (math.pi / 2, math.pi / 2 + 2.094, math.pi / 2 + 4.189)],
-                      ("agent", 1)))
+        prims.append(
+            (
+                "polygon",
+                [
+                    (p[1, 0] + tri_r * math.cos(a), p[1, 1] + tri_r * math.sin(a))
+                    for a in (math.pi / 2, math.pi / 2 + 2.094, math.pi / 2 + 4.189)
+                ],
+                ("agent", 1),
+            )
+        )
         if self.wind > 0:
             for gx in np.linspace(cx - 1.0, cx + 1.0, 5):
                 prims.append(("arrow", gx, cy + 1.1, gx, cy + 1.1 - 0.08 * self.wind, "wind"))

@@ -21,24 +21,26 @@ Conventions (paper = /work/shared/reference/snd_paper.tex, note = snd_reference.
 
 How this differs from the reference code (HetGPPO ``utils.py``, note §1.5-§1.6), deliberately:
 
-1. The reference takes ``var_j`` from agent i's distribution (bug since Jan 2023), so its "wasserstein" collapses
-   to |mu_i - mu_j| and std never contributes. Here agent j's std is always agent j's. Nothing in this module
-   reproduces the bug; to compare with published curves (which are effectively means-only) use
+1. The reference takes ``var_j`` from agent i's distribution (bug since Jan 2023), so its "wasserstein"
+   collapses to |mu_i - mu_j| and std never contributes. Here agent j's std is always agent j's. Nothing in
+   this module reproduces the bug; to compare with published curves (which are effectively means-only) use
    ``metric="mean_l2"`` and keep in mind point 2.
 2. The reference averages per-dimension 1-D W2 over the action dimensions (an L1-like mean); here the action
-   vector is compared as one multivariate Gaussian (sqrt of the sum over dimensions). If every dimension differs
-   by the same delta, the reference reports delta and this module delta * sqrt(A): a factor of up to sqrt(A).
+   vector is compared as one multivariate Gaussian (sqrt of the sum over dimensions). If every dimension
+   differs by the same delta, the reference reports delta and this module delta * sqrt(A): a factor of up to
+   sqrt(A).
 3. The reference's one-sided "kl" matrix stores KL(i||j) for i<j symmetrically; here the "kl" matrix is the
    true asymmetric one.
 
 Divergences (``"kl"``, ``"symmetric_kl"``, ``"bhattacharyya"``) are *not* metrics in the sense of paper
 Definition 1 (\\label{def:metric_properties}): they violate the triangle inequality (and KL symmetry).
-``"hellinger"`` and ``"wasserstein"`` are metrics; ``"mean_l2"`` is a pseudo-metric on Gaussians (ignores std).
+``"hellinger"`` and ``"wasserstein"`` are metrics; ``"mean_l2"`` is a pseudo-metric on Gaussians (ignores
+std).
 
 Zero std: valid for ``"wasserstein"`` and ``"mean_l2"`` (delta policies; W2 tends to |mu_a - mu_b|, paper
 Fig. fig:w_vs_kl), computed without any floor. The Hellinger, Bhattacharyya and KL forms divide by sigma^2, so
-they use ``max(std, std_floor)`` with ``std_floor = DIVERGENCE_STD_FLOOR = 1e-6`` action units by default (note
-§8); with a floor, two policies whose stds both lie below it are treated as having equal std.
+they use ``max(std, std_floor)`` with ``std_floor = DIVERGENCE_STD_FLOOR = 1e-6`` action units by default
+(note §8); with a floor, two policies whose stds both lie below it are treated as having equal std.
 
 Missing pairs: a distance matrix may hold NaN for a pair with no data (``DiversityWindow`` does this when two
 agents share no sample). ``snd`` averages over the pairs that have data (NaN if none), ``agent_mean_distance``
@@ -77,8 +79,9 @@ SYMMETRIC_METRICS = ("wasserstein", "hellinger", "bhattacharyya", "symmetric_kl"
 #: Clustering rules accepted by :func:`hse`.
 HSE_CLUSTERINGS = ("single", "complete", "reference")
 _FLOORED_METRICS = ("hellinger", "bhattacharyya", "kl", "symmetric_kl")
-# Bound on the number of float64 elements of one temporary in behavioral_distance_matrix (about 32 MB).
-_CHUNK_ELEMENTS = 1 << 22
+# Observations per chunk in behavioral_distance_matrix are chosen so one temporary holds about this many
+# float64 (512 KB): cache-sized, measured fastest on the bench (2^16 vs 2^14..2^22), and memory stays bounded.
+_CHUNK_ELEMENTS = 1 << 16
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -112,19 +115,18 @@ def _first_bad(mask: np.ndarray) -> tuple[int, ...]:
 
 def _check_values(arr: np.ndarray, name: str, is_std: bool, describe) -> None:
     """Raise ValueError on NaN/Inf (and negative values for std); ``describe(index)`` names the location."""
-    # fast path (one reduction each): a finite sum means every element is finite, barring overflow
-    total = arr.sum()
-    if math.isfinite(total) and not (is_std and arr.min() < 0.0):
-        return
     finite = np.isfinite(arr)
+    if finite.all() and not (is_std and arr.min() < 0.0):
+        return
     if not finite.all():
         idx = _first_bad(~finite)
-        raise ValueError(f"{name} has a non-finite value ({arr[idx]!r}) {describe(idx)}")
+        raise ValueError(f"{name} has a non-finite value ({float(arr[idx])!r}) {describe(idx)}")
     if is_std:
         negative = arr < 0.0
         if negative.any():
             idx = _first_bad(negative)
-            raise ValueError(f"{name} has a negative standard deviation ({arr[idx]!r}) {describe(idx)}")
+            value = float(arr[idx])
+            raise ValueError(f"{name} has a negative standard deviation ({value!r}) {describe(idx)}")
 
 
 def _describe_plain(idx: tuple[int, ...]) -> str:
@@ -136,14 +138,14 @@ def _describe_plain(idx: tuple[int, ...]) -> str:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _kernel(mean_a, std_a, mean_b, std_b, metric: str, std_floor: float) -> np.ndarray:
-    """Distance between diagonal Gaussians over the last axis, no validation; arrays broadcast."""
+def _kernel(mean_a, std_a, mean_b, std_b, metric: str, std_floor: float, axis: int = -1) -> np.ndarray:
+    """Distance between diagonal Gaussians over the action axis ``axis``, no validation; arrays broadcast."""
     dmu = mean_a - mean_b
     if metric == "wasserstein":
         dsig = std_a - std_b
-        return np.sqrt((dmu * dmu).sum(axis=-1) + (dsig * dsig).sum(axis=-1))
+        return np.sqrt((dmu * dmu).sum(axis=axis) + (dsig * dsig).sum(axis=axis))
     if metric == "mean_l2":
-        return np.sqrt((dmu * dmu).sum(axis=-1))
+        return np.sqrt((dmu * dmu).sum(axis=axis))
     sa = np.maximum(std_a, std_floor)
     sb = np.maximum(std_b, std_floor)
     va = sa * sa
@@ -153,22 +155,35 @@ def _kernel(mean_a, std_a, mean_b, std_b, metric: str, std_floor: float) -> np.n
         vsum = va + vb
         # ln of the Bhattacharyya coefficient of independent 1-D Gaussians, summed over dimensions:
         # BC_d = sqrt(2 s_a s_b / (s_a^2 + s_b^2)) exp(-dmu^2 / (4 (s_a^2 + s_b^2)))
-        log_bc = np.sum(0.5 * np.log(2.0 * sa * sb / vsum) - dmu2 / (4.0 * vsum), axis=-1)
+        log_bc = np.sum(0.5 * np.log(2.0 * sa * sb / vsum) - dmu2 / (4.0 * vsum), axis=axis)
         log_bc = np.minimum(log_bc, 0.0)
         if metric == "bhattacharyya":
-            return -log_bc
+            return 0.0 - log_bc  # (0.0 - x, not -x: no -0.0)
         # H^2 = 1 - BC, via expm1 so that tiny distances keep their precision
-        return np.sqrt(np.clip(-np.expm1(log_bc), 0.0, 1.0))
+        return np.sqrt(np.clip(0.0 - np.expm1(log_bc), 0.0, 1.0))
     if metric == "kl":
         # KL(a || b) = sum_d 0.5 (r - 1 - ln r) + dmu^2 / (2 s_b^2), r = s_a^2 / s_b^2
         u = va / vb - 1.0
-        return np.maximum(np.sum(0.5 * (u - np.log1p(u)) + dmu2 / (2.0 * vb), axis=-1), 0.0)
+        return np.maximum(np.sum(0.5 * (u - np.log1p(u)) + dmu2 / (2.0 * vb), axis=axis), 0.0)
     if metric == "symmetric_kl":
         # KL(a||b) + KL(b||a) (Jeffreys, the sum as in the reference code); the log terms cancel exactly:
         # sum_d ((s_a^2 - s_b^2)^2 + dmu^2 (s_a^2 + s_b^2)) / (2 s_a^2 s_b^2)
         dv = va - vb
-        return np.sum((dv * dv + dmu2 * (va + vb)) / (2.0 * va * vb), axis=-1)
+        return np.sum((dv * dv + dmu2 * (va + vb)) / (2.0 * va * vb), axis=axis)
     raise ValueError(f"unknown metric {metric!r}")  # pragma: no cover - guarded by _check_metric
+
+
+def _sample_pair_distances(mean, std, iu0, iu1, metric: str, std_floor: float) -> np.ndarray:
+    """f(pi_iu0[k], pi_iu1[k]) for one observation: mean, std [m, A] -> [P] (no validation)."""
+    if metric == "wasserstein":
+        both = np.concatenate((mean, std), axis=1)
+        diff = both.take(iu0, axis=0) - both.take(iu1, axis=0)
+        return np.sqrt(np.einsum("pk,pk->p", diff, diff))
+    if metric == "mean_l2":
+        diff = mean.take(iu0, axis=0) - mean.take(iu1, axis=0)
+        return np.sqrt(np.einsum("pk,pk->p", diff, diff))
+    return _kernel(mean.take(iu0, axis=0), std.take(iu0, axis=0), mean.take(iu1, axis=0),
+                   std.take(iu1, axis=0), metric, std_floor)
 
 
 def gaussian_distance(mean_a, std_a, mean_b, std_b, metric: str = "wasserstein", *,
@@ -193,6 +208,8 @@ def gaussian_distance(mean_a, std_a, mean_b, std_b, metric: str = "wasserstein",
 
     Raises ValueError on an unknown metric, NaN/Inf, negative std, empty input, a missing action axis or
     shapes that do not broadcast / disagree on the action axis; the message names the array and index/axis.
+    A divergence of finite but extreme inputs (e.g. |dmu| ~ 1e300) can overflow to inf; the matrix functions
+    reject that with a ValueError naming the pair.
     """
     _check_metric(metric)
     std_floor = _check_floor(std_floor)
@@ -214,7 +231,8 @@ def gaussian_distance(mean_a, std_a, mean_b, std_b, metric: str = "wasserstein",
         raise ValueError(f"leading (observation) axes do not broadcast: {shapes}") from exc
     for arr, name in zip(arrays, names, strict=True):
         _check_values(arr, name, name.startswith("std"), _describe_plain)
-    return _kernel(*arrays, metric=metric, std_floor=std_floor)
+    with np.errstate(over="ignore"):
+        return _kernel(*arrays, metric=metric, std_floor=std_floor)
 
 
 def bures_wasserstein(mean_a, cov_a, mean_b, cov_b) -> np.ndarray:
@@ -267,21 +285,36 @@ def _agent_name(agent_ids, i: int) -> str:
     return f"agent {agent_ids[i]!r}" if agent_ids is not None else f"agent {i}"
 
 
+def _rows_kernel(mean_t, std_t, i: int, metric: str, std_floor: float) -> np.ndarray:
+    """f(pi_i, pi_j) for j > i over a chunk: mean_t, std_t agent-major [n, A, S] -> [n - i - 1, S]."""
+    if metric in ("wasserstein", "mean_l2"):
+        buf = mean_t[i + 1:] - mean_t[i]
+        np.square(buf, out=buf)
+        squared = buf.sum(axis=1)
+        if metric == "wasserstein":
+            np.subtract(std_t[i + 1:], std_t[i], out=buf)
+            np.square(buf, out=buf)
+            squared += buf.sum(axis=1)
+        return np.sqrt(squared, out=squared)
+    return _kernel(mean_t[i], std_t[i], mean_t[i + 1:], std_t[i + 1:], metric, std_floor, axis=-2)
+
+
 def behavioral_distance_matrix(mean, std, metric: str = "wasserstein", weights=None, *,
                                std_floor: float = DIVERGENCE_STD_FLOOR,
                                agent_ids: Sequence[str] | None = None) -> np.ndarray:
     """Behavioural distance matrix D [n, n] over a set of observations (paper "Behavioral Distance Matrix").
 
-    mean, std: [..., n, A]; ``mean[o..., i, :]`` is policy i's output on observation o. Every leading index is one
-    observation on which all n policies were evaluated (the paper's B x N rollout observations, flattened or
-    not; a 2-D input is one observation). d(i, j) = sum_o w_o f(pi_i(o), pi_j(o)) / sum_o w_o, with w_o = 1
+    mean, std: [..., n, A]; ``mean[o..., i, :]`` is policy i's output on observation o. Every leading index is
+    one observation on which all n policies were evaluated (the paper's B x N rollout observations, flattened
+    or not; a 2-D input is one observation). d(i, j) = sum_o w_o f(pi_i(o), pi_j(o)) / sum_o w_o, with w_o = 1
     unless ``weights`` (shape = the leading shape, non-negative, positive sum) is given: the paper's
     d(i,j) = 1/(|B||N|) sum_t sum_k W2(pi_i(o_k^t), pi_j(o_k^t)) for the default metric.
 
     Returns float64 [n, n] with a zero diagonal; symmetric for every metric except "kl", whose entry [i, j] is
-    the mean of KL(pi_i || pi_j). Vectorised over observations and pairs, chunked to bound temporaries at about
-    32 MB. ``agent_ids`` only names agents in error messages. Raises ValueError (naming agent, observation index
-    and action dimension) on NaN/Inf, negative std, shape mismatch or empty input.
+    the mean of KL(pi_i || pi_j). Vectorised over observations and pairs (agent-major layout, one broadcast
+    per agent i against all j > i), chunked over observations so temporaries stay about 0.5 MB whatever the
+    input size. ``agent_ids`` only names agents in error messages. Raises ValueError (naming agent,
+    observation index and action dimension) on NaN/Inf, negative std, shape mismatch or empty input.
     """
     _check_metric(metric)
     std_floor = _check_floor(std_floor)
@@ -331,23 +364,24 @@ def behavioral_distance_matrix(mean, std, metric: str = "wasserstein", weights=N
         return dist
     both_ways = metric not in SYMMETRIC_METRICS
     chunk = max(1, _CHUNK_ELEMENTS // max(1, (n - 1) * action_dim))
-    for start in range(0, n_obs, chunk):
-        stop = min(n_obs, start + chunk)
-        m_c, s_c = mu[start:stop], sd[start:stop]
-        w_c = None if w is None else w[start:stop, None]
-        for i in range(n - 1):
-            ma, sa = m_c[:, i:i + 1, :], s_c[:, i:i + 1, :]
-            mb, sb = m_c[:, i + 1:, :], s_c[:, i + 1:, :]
-            d_ab = _kernel(ma, sa, mb, sb, metric, std_floor)  # [chunk, n - i - 1]
-            if w_c is not None:
-                d_ab = d_ab * w_c
-            dist[i, i + 1:] += np.sum(d_ab, axis=0)
-            if both_ways:
-                d_ba = _kernel(mb, sb, ma, sa, metric, std_floor)
-                if w_c is not None:
-                    d_ba = d_ba * w_c
-                dist[i + 1:, i] += np.sum(d_ba, axis=0)
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below, per pair
+        for start in range(0, n_obs, chunk):
+            stop = min(n_obs, start + chunk)
+            # agent-major [n, A, chunk]: every pair operation below runs over contiguous observations
+            m_c = np.ascontiguousarray(mu[start:stop].transpose(1, 2, 0))
+            s_c = np.ascontiguousarray(sd[start:stop].transpose(1, 2, 0))
+            w_c = None if w is None else w[start:stop]
+            for i in range(n - 1):
+                d_ab = _rows_kernel(m_c, s_c, i, metric, std_floor)  # [n - i - 1, chunk]: f(pi_i, pi_j)
+                dist[i, i + 1:] += d_ab.sum(axis=1) if w_c is None else d_ab @ w_c
+                if both_ways:
+                    d_ba = _kernel(m_c[i + 1:], s_c[i + 1:], m_c[i], s_c[i], metric, std_floor, axis=-2)
+                    dist[i + 1:, i] += d_ba.sum(axis=1) if w_c is None else d_ba @ w_c
     dist /= total_weight
+    if not np.isfinite(dist).all():
+        i, j = _first_bad(~np.isfinite(dist))
+        pair = f"{_agent_name(agent_ids, i)} and {_agent_name(agent_ids, j)}"
+        raise ValueError(f"{metric} distance between {pair} is not finite (values too large for this metric)")
     if not both_ways:
         iu = np.triu_indices(n, 1)
         dist[(iu[1], iu[0])] = dist[iu]
@@ -369,7 +403,8 @@ def _check_distance_matrix(distance_matrix, require_symmetric: bool) -> np.ndarr
         raise ValueError(f"distance_matrix has an infinite entry for pair (agent {i}, agent {j})")
     if (dist < 0.0).any():
         i, j = _first_bad(dist < 0.0)
-        raise ValueError(f"distance_matrix has a negative entry {dist[i, j]!r} for pair (agent {i}, agent {j})")
+        raise ValueError(f"distance_matrix has a negative entry {float(dist[i, j])!r} "
+                         f"for pair (agent {i}, agent {j})")
     n = dist.shape[0]
     if n:
         diag = np.diag(dist)
@@ -377,22 +412,23 @@ def _check_distance_matrix(distance_matrix, require_symmetric: bool) -> np.ndarr
         bad = ~(np.abs(diag) <= 1e-12 * scale)
         if bad.any():
             i = int(np.argmax(bad))
-            raise ValueError(f"distance_matrix diagonal must be 0 (agent {i} has {diag[i]!r}); D is hollow")
+            raise ValueError(f"distance_matrix diagonal must be 0 (agent {i} has {float(diag[i])!r}); "
+                             "D is hollow")
         if require_symmetric:
             asym = ~np.isclose(dist, dist.T, rtol=1e-9, atol=1e-12 * scale, equal_nan=True)
             if asym.any():
                 i, j = _first_bad(asym)
                 raise ValueError(f"distance_matrix is not symmetric at pair (agent {i}, agent {j}): "
-                                 f"{dist[i, j]!r} vs {dist[j, i]!r}")
+                                 f"{float(dist[i, j])!r} vs {float(dist[j, i])!r}")
     return dist
 
 
 def snd(distance_matrix) -> float:
     """System Neural Diversity: mean behavioural distance over unique pairs (paper Eq. (SND), subsec:SND).
 
-    SND(D) = 2 / (n (n - 1)) * sum_{i<j} d(i, j). For a non-symmetric D (the one-sided "kl" matrix) the mean of
-    all off-diagonal entries is returned, which equals the formula for symmetric D. n < 2 gives 0.0. NaN entries
-    are missing pairs and are left out of the mean; if every pair is missing the result is NaN.
+    SND(D) = 2 / (n (n - 1)) * sum_{i<j} d(i, j). For a non-symmetric D (the one-sided "kl" matrix) the mean
+    of all off-diagonal entries is returned, which equals the formula for symmetric D. n < 2 gives 0.0. NaN
+    entries are missing pairs and are left out of the mean; if every pair is missing the result is NaN.
     Properties (tested): D with all d(i,j) = x gives x for every n (Property prop:invariance, proof
     app:proof_invariance); n agents in n_c equal clusters at distance x give x n (n_c-1) / (n_c (n-1))
     (Property prop:redundancy, proof app:proof_redundancy).
@@ -426,12 +462,13 @@ def agent_mean_distance(distance_matrix) -> np.ndarray:
 def agent_contributions(distance_matrix) -> np.ndarray:
     """Per-agent share of the system diversity [n], fractions summing to 1.
 
-    Paper "Behavioral Distance Matrix" paragraph: agent i's contribution is the row sum of D (divided by n; the
-    paper's example gives x (n-1)/n to the odd agent and x/n to the others), expressed as a relative fraction of
-    the total. The constant 1/n cancels, so this returns row_sum_i / sum_k row_sum_k; e.g. one agent at distance x
-    from n-1 identical agents gets 1/2 and the others 1/(2(n-1)) each. All-zero D gives the zero vector; n = 1
-    gives [0.0]. With missing (NaN) pairs the row means over available pairs (:func:`agent_mean_distance`) are
-    normalised instead (identical when nothing is missing); agents without data get NaN.
+    Paper "Behavioral Distance Matrix" paragraph: agent i's contribution is the row sum of D (divided by n;
+    the paper's example gives x (n-1)/n to the odd agent and x/n to the others), expressed as a relative
+    fraction of the total. The constant 1/n cancels, so this returns row_sum_i / sum_k row_sum_k; e.g. one
+    agent at distance x from n-1 identical agents gets 1/2 and the others 1/(2(n-1)) each. All-zero D gives
+    the zero vector; n = 1 gives [0.0]. With missing (NaN) pairs the row means over available pairs
+    (:func:`agent_mean_distance`) are normalised instead (identical when nothing is missing); agents without
+    data get NaN.
     """
     row = agent_mean_distance(distance_matrix)
     total = float(np.nansum(row))
@@ -498,12 +535,15 @@ def _merge_heights(dist: np.ndarray, clustering: str) -> list[tuple[float, list[
 def _reference_clusters(dist: np.ndarray, level: float) -> list[frozenset]:
     """HetGPPO's greedy "diametric" clusters at ``level`` (note §3): may overlap."""
     n = dist.shape[0]
+    rows = dist.tolist()
     clusters = set()
     for seed in range(n):
         members = [seed]
+        farthest = list(rows[seed])  # farthest[j] = max over current members k of d(k, j)
         for j in range(n):
-            if j != seed and all(dist[k, j] <= level for k in members):
+            if j != seed and farthest[j] <= level:  # j within `level` of every member
                 members.append(j)
+                farthest = [max(a, b) for a, b in zip(farthest, rows[j], strict=True)]
         clusters.add(frozenset(members))
     return list(clusters)
 
@@ -511,19 +551,20 @@ def _reference_clusters(dist: np.ndarray, level: float) -> list[frozenset]:
 def hse(distance_matrix, clustering: str = "single") -> float:
     """Hierarchic Social Entropy, HSE = integral_0^inf E(h) dh (paper Eq. \\label{eq:hse}, Balch 2000).
 
-    E(h) is the Shannon entropy in bits, -sum_c p_c log2 p_c, of the clustering of the agents at level h; it is a
-    step function of h, so the integral is computed exactly as sum_k (h_k - h_{k-1}) E(h_{k-1}) over the sorted
-    merge heights (h_0 = 0), with no discretisation. Units: distance units x bits. n < 2 gives 0.0; a matrix
-    with missing (NaN) pairs gives NaN.
+    E(h) is the Shannon entropy in bits, -sum_c p_c log2 p_c, of the clustering of the agents at level h; it
+    is a step function of h, so the integral is computed exactly as sum_k (h_k - h_{k-1}) E(h_{k-1}) over the
+    sorted merge heights (h_0 = 0), with no discretisation. Units: distance units x bits. n < 2 gives 0.0; a
+    matrix with missing (NaN) pairs gives NaN.
 
     clustering:
       * "single" (the paper's text): agents within distance h are in one cluster, transitively (connected
         components of the graph d <= h, i.e. the single-linkage dendrogram cut at h).
       * "complete": complete-linkage dendrogram cut at h (clusters of diameter <= h that form a partition);
         ties are merged lowest-index pair first.
-      * "reference": HetGPPO's greedy variant (note §3): for each seed agent, agents are added in index order if
-        within h of every current member; duplicate clusters are removed; clusters may overlap, and
-        p_c = |c| / sum_c |c|. Evaluated at the sorted pair distances (inclusive <=).
+      * "reference": HetGPPO's greedy variant (note §3): for each seed agent, agents are added in index order
+        if within h of every current member; duplicate clusters are removed; clusters may overlap, and
+        p_c = |c| / sum_c |c|. Evaluated at the sorted pair distances (inclusive <=); O(n^5) in the worst
+        case, meant for comparison with the reference on small teams.
     n equidistant agents at distance x give x log2(n) for all three (tested).
     """
     if clustering not in HSE_CLUSTERINGS:
@@ -585,25 +626,28 @@ class _Layout:
 class DiversityWindow:
     """Incremental behavioural distance matrix over a sliding window of observations, for live use.
 
-    Each sample is one observation on which a set of agents' policies were evaluated (``add``). The window keeps
-    every sample's pair-distance vector and, per agent pair, a running sum and count, so ``matrix()``, ``snd()``,
-    ``hse()`` and ``contributions()`` are O(n^2) reads. d(i, j) = mean of f(pi_i(o), pi_j(o)) over the window
-    samples that contain both i and j (paper Eq. for d(i,j)); a pair with no common sample is NaN in ``matrix()``
-    and left out of ``snd()`` (mean over the pairs that have data; NaN if none); ``hse()`` is NaN while any pair is
-    missing (see the module docstring).
+    Each sample is one observation on which a set of agents' policies were evaluated (``add``). The window
+    keeps every sample's pair-distance vector and, per agent pair, a running sum and count, so ``matrix()``,
+    ``snd()``, ``hse()`` and ``contributions()`` are O(n^2) reads. d(i, j) = mean of f(pi_i(o), pi_j(o)) over
+    the window samples that contain both i and j (paper Eq. for d(i,j)); a pair with no common sample is NaN
+    in ``matrix()`` and left out of ``snd()`` (mean over the pairs that have data; NaN if none); ``hse()`` is
+    NaN while any pair is missing (see the module docstring).
 
-    Stability: running sums use compensated summation (Knuth TwoSum per update, errors accumulated in a separate
-    compensation term, Kahan-Babuska-Neumaier style), evictions subtract the stored value the same way, and a
-    pair whose count returns to 0 is reset to exactly 0. The read value sum + compensation stays within a few ulp
-    of the exact window sum, independent of the number of adds (tested: 1e5 adds/evictions, <= 1e-9 relative).
+    Stability: running sums use compensated summation (Knuth TwoSum per update, errors accumulated in a
+    separate compensation term, Kahan-Babuska-Neumaier style), evictions subtract the stored value the same
+    way, and a pair whose count returns to 0 is reset to exactly 0. Each TwoSum error term is exact, so the
+    read value sum + compensation differs from the exact window sum by about eps * |sum| + eps^2 * (sum of
+    |updates|), i.e. no drift even after large values have come and gone (tested: 1e5 random adds/evictions
+    with magnitudes over 6 decades, and a burst of 1e8-sized distances followed by 1e-4-sized ones, both
+    <= 1e-9 relative to a fresh recompute; the benchmark runs 1e6 adds).
 
-    Eviction (after each add): samples with ``step <= newest_step - max_age_steps`` leave (the window holds the
-    last ``max_age_steps`` step values), then the oldest (smallest step, then earliest added) beyond
+    Eviction (after each add): samples with ``step <= newest_step - max_age_steps`` leave (the window holds
+    the last ``max_age_steps`` step values), then the oldest (smallest step, then earliest added) beyond
     ``max_samples`` leave. A sample that is already too old when added is evicted at once (``n_evicted``).
 
     Agents: ``agent_ids`` lists the current agents in order of first appearance (join order; an agent that
-    rejoins after ``remove_agent`` goes to the end as a new agent with fresh pairs). Agents join by appearing in an
-    ``add``'s ``agent_ids``. Only symmetric metrics are accepted (not the one-sided "kl").
+    rejoins after ``remove_agent`` goes to the end as a new agent with fresh pairs). Agents join by appearing
+    in an ``add``'s ``agent_ids``. Only symmetric metrics are accepted (not the one-sided "kl").
     """
 
     def __init__(self, metric: str = "wasserstein", max_age_steps: int | None = None,
@@ -623,7 +667,7 @@ class DiversityWindow:
         self.n_evicted = 0
         self.clear()
 
-    # -- state ------------------------------------------------------------------------------------------------
+    # -- state -----------------------------------------------------------------------------------------------
 
     def clear(self) -> None:
         """Drop every sample and every agent, and forget the action dimension (a fresh window)."""
@@ -668,7 +712,7 @@ class DiversityWindow:
         """Largest step in the window (None when empty)."""
         return self._last_step if self._heap else None
 
-    # -- mutation ---------------------------------------------------------------------------------------------
+    # -- mutation --------------------------------------------------------------------------------------------
 
     def _triu_for(self, m: int):
         pair = self._triu.get(m)
@@ -690,8 +734,8 @@ class DiversityWindow:
             if isinstance(last, (int, np.integer)) and not isinstance(last, bool):
                 step = int(last)
             else:
-                raise ValueError(f"no step for observation_key {observation_key!r}: pass step=<int> or use a key "
-                                 "whose last element is the int observation step")
+                raise ValueError(f"no step for observation_key {observation_key!r}: pass step=<int> or use "
+                                 "a key whose last element is the int observation step")
         elif isinstance(step, bool) or not isinstance(step, (int, np.integer)):
             raise ValueError(f"step must be an int, got {step!r}")
         step = int(step)
@@ -737,18 +781,19 @@ class DiversityWindow:
         """Add one observation: all listed agents' policy outputs on it, then evict.
 
         observation_key: hashable, unique in the window, e.g. ("agent_0", 17) = (observed agent, step).
-        mean, std: [m, A] in ``agent_ids`` order (None = the current agents, or "0".."m-1" when there are none).
-        step: int observation step for age eviction (default: observation_key[-1] if it is an int).
+        mean, std: [m, A] in ``agent_ids`` order (None = the current agents, or "0".."m-1" when there are
+        none). step: int observation step for age eviction (default: observation_key[-1] if it is an int).
         Raises ValueError (naming the agent id for bad values) and leaves the window unchanged on bad input.
         """
         step, mu, sd, ids = self._validate(observation_key, mean, std, agent_ids, step)
         m = len(ids)
         iu0, iu1 = self._triu_for(m)
-        dists = _kernel(mu[iu0], sd[iu0], mu[iu1], sd[iu1], self.metric, self.std_floor)
+        with np.errstate(over="ignore", invalid="ignore"):
+            dists = _sample_pair_distances(mu, sd, iu0, iu1, self.metric, self.std_floor)
         if not np.isfinite(dists).all():
             k = int(np.argmax(~np.isfinite(dists)))
-            raise ValueError(f"{self.metric} distance between agents {ids[iu0[k]]!r} and {ids[iu1[k]]!r} is not "
-                             "finite (values too large for this metric)")
+            raise ValueError(f"{self.metric} distance between agents {ids[iu0[k]]!r} and {ids[iu1[k]]!r} "
+                             "is not finite (values too large for this metric)")
         # --- from here on nothing can fail: mutate
         if self._action_dim is None:
             self._action_dim = mu.shape[1]
@@ -814,7 +859,7 @@ class DiversityWindow:
     def _accumulate(self, flat: np.ndarray, values: np.ndarray, sign: int) -> None:
         """sum[flat] += sign * values with an exact TwoSum error term added to comp[flat]."""
         x = values if sign > 0 else -values
-        s = self._sum[flat]
+        s = self._sum.take(flat)
         t = s + x
         bp = t - s
         err = (s - (t - bp)) + (x - bp)
@@ -858,7 +903,7 @@ class DiversityWindow:
         self._read_cache = None
         self._last_layout = None
 
-    # -- reads ------------------------------------------------------------------------------------------------
+    # -- reads -----------------------------------------------------------------------------------------------
 
     def _read_indices(self):
         if self._read_cache is None or self._read_cache[0] != self._cap:

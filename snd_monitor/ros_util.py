@@ -37,11 +37,13 @@ def float64_array(values: Any) -> array.array:
     return array.array("d", np.asarray(values, dtype=np.float64).tobytes())
 
 
-def run_node(make_node: Callable[[], Any], argv: list[str] | None = None, executor: str = "single") -> int:
+def run_node(make_node: Callable[[], Any], argv: list[str] | None = None,
+             executor: str | None = "single") -> int:
     """Standard Jazzy-safe node main: init, build, spin until SIGINT/shutdown, clean up. Returns an exit code.
 
-    ``make_node`` may raise ``ValueError`` for a bad parameter: it is printed as a clear startup error (exit 2).
-    Jazzy (rclpy 7.1) has no ``with rclpy.init()``; we use init/try_shutdown explicitly.
+    ``make_node`` may raise ``ValueError`` for a bad parameter: printed as a clear startup error (exit 2).
+    Jazzy (rclpy 7.1) has no ``with rclpy.init()``; we use init/try_shutdown explicitly. ``executor`` is
+    "single" or "events"; None takes the node's ``executor_kind`` attribute (a node parameter), else "single".
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -54,6 +56,8 @@ def run_node(make_node: Callable[[], Any], argv: list[str] | None = None, execut
         except ValueError as err:
             print(f"startup error: {err}", file=sys.stderr)
             return 2
+        if executor is None:
+            executor = getattr(node, "executor_kind", "single")
         if executor == "events":
             from rclpy.experimental import EventsExecutor
 
@@ -73,3 +77,68 @@ def run_node(make_node: Callable[[], Any], argv: list[str] | None = None, execut
                 close()
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# parameters and QoS shared by policy_node and monitor
+# ----------------------------------------------------------------------------------------------------------
+
+#: KEEP_LAST depth of the per-robot streams (observation, policy_evaluation): 50 messages = 1 s at 50 Hz, so
+#: a subscriber that stalls (GC, CPU contention with 16 nodes on 2 cores) for up to a second loses nothing;
+#: at 16 robots the monitor holds at most 16 x 50 PolicyEvaluation messages (16 entries each) in DDS queues.
+STREAM_DEPTH = 50
+#: Depth of /snd, /snd/value, /snd/distance_matrix, action and /diagnostics (latest values matter; 10 absorbs
+#: a short stall of a plotting tool without back-pressure on the monitor).
+REPORT_DEPTH = 10
+
+
+def stream_qos(depth: int = STREAM_DEPTH):
+    """RELIABLE, KEEP_LAST ``depth``, VOLATILE: per-robot observation / policy_evaluation / action streams."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def latched_qos():
+    """RELIABLE, KEEP_LAST 1, TRANSIENT_LOCAL: the latest value for late subscribers (/snd/latest)."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def declare_typed_parameters(node: Any, specs: list[tuple[str, Any, str, str]]) -> dict[str, Any]:
+    """Declare parameters with explicit types and defaults; returns ``{name: value}``.
+
+    ``specs``: ``(name, default, type, description)`` with type one of bool, int, double, string,
+    string_array, double_array. An override of the wrong type (``-p evaluate_every:=abc``) raises ValueError
+    naming the parameter, so the node constructor fails with a clear startup error. Empty arrays are
+    declared by type (rclpy would otherwise infer BYTE_ARRAY) and read back as ``[]``.
+    """
+    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.exceptions import ParameterException
+    from rclpy.parameter import Parameter
+
+    types = {"bool": Parameter.Type.BOOL, "int": Parameter.Type.INTEGER, "double": Parameter.Type.DOUBLE,
+             "string": Parameter.Type.STRING, "string_array": Parameter.Type.STRING_ARRAY,
+             "double_array": Parameter.Type.DOUBLE_ARRAY}
+    values: dict[str, Any] = {}
+    for name, default, type_name, description in specs:
+        ptype = types[type_name]
+        descriptor = ParameterDescriptor(description=f"{description} ({type_name}, default {default!r})",
+                                         type=ptype.value)
+        try:
+            if isinstance(default, list) and not default:
+                param = node.declare_parameter(name, ptype, descriptor)
+            else:
+                param = node.declare_parameter(name, default, descriptor)
+        except ParameterException as err:
+            raise ValueError(f"parameter {name!r} must be {type_name}: {err}") from err
+        value = param.value
+        if value is None:
+            value = default
+        if type_name.endswith("_array"):
+            value = list(value)
+        values[name] = value
+    return values

@@ -97,3 +97,100 @@ def wait_for(condition: Callable[[], bool], timeout: float, spin: Callable[[], N
 
 
 PYTHON = sys.executable
+
+
+# ----------------------------------------------------------------------------------------------------------
+# in-process rclpy sessions and SND cross-checks (policy_node / monitor tests)
+# ----------------------------------------------------------------------------------------------------------
+
+
+class RosSession:
+    """rclpy init + one SingleThreadedExecutor for nodes created in the test process; close() cleans up."""
+
+    def __init__(self):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        self._rclpy = rclpy
+        rclpy.init()
+        self.executor = SingleThreadedExecutor()
+        self.nodes: list = []
+
+    def add(self, node):
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def spin(self, timeout: float = 0.02) -> None:
+        self.executor.spin_once(timeout_sec=timeout)
+
+    def spin_for(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self.spin(0.01)
+
+    def spin_until(self, condition: Callable[[], bool], timeout: float, what: str) -> None:
+        wait_for(condition, timeout, spin=lambda: self.spin(0.01), what=what)
+
+    def close(self) -> None:
+        for node in reversed(self.nodes):
+            try:
+                self.executor.remove_node(node)
+                node.destroy_node()
+            except Exception:  # noqa: BLE001 - best-effort teardown
+                pass
+        self.executor.shutdown()
+        self._rclpy.try_shutdown()
+
+
+def diagnostics_values(msg, name: str) -> dict[str, str] | None:
+    """KeyValues of the DiagnosticStatus called ``name`` in a DiagnosticArray (None if absent)."""
+    for status in msg.status:
+        if status.name == name:
+            return {kv.key: kv.value for kv in status.values}
+    return None
+
+
+def diagnostics_level(msg, name: str):
+    for status in msg.status:
+        if status.name == name:
+            return status.level
+    return None
+
+
+def rebuild_from_evaluations(evaluations: dict, report, metric: str | None = None):
+    """The distance matrix the monitor should have published in ``report`` (a SystemDiversity message).
+
+    ``evaluations`` maps (policy_id, observed_agent_id, step) -> (mean float32[A], std float32[A]) as seen on
+    the policy_evaluation topics. Samples = every observation key with a step in [first_step, last_step] on
+    which every policy of ``report.agent_ids`` reported; rows in report.agent_ids order; float32 -> float64.
+    Returns (matrix [n, n], number of samples) from snd_monitor.diversity.behavioral_distance_matrix.
+    """
+    import numpy as np
+
+    from snd_monitor.diversity import behavioral_distance_matrix
+
+    ids = list(report.agent_ids)
+    keys = sorted({(k, s) for (_p, k, s) in evaluations if report.first_step <= s <= report.last_step})
+    keys = [key for key in keys if all((p, *key) in evaluations for p in ids)]
+    if not keys:
+        return None, 0
+    mean = np.array([[np.asarray(evaluations[(p, *key)][0], np.float32) for p in ids] for key in keys],
+                    dtype=np.float64)
+    std = np.array([[np.asarray(evaluations[(p, *key)][1], np.float32) for p in ids] for key in keys],
+                   dtype=np.float64)
+    return behavioral_distance_matrix(mean, std, metric=metric or report.metric), len(keys)
+
+
+def assert_report_matches(evaluations: dict, report, tol: float = 1e-9) -> None:
+    """/snd report == diversity on the same samples: sample count exact, matrix and SND to ``tol``."""
+    import numpy as np
+
+    from snd_monitor.diversity import snd
+
+    matrix, count = rebuild_from_evaluations(evaluations, report)
+    assert count == report.samples, f"report covers {report.samples} samples, the evaluations give {count}"
+    n = len(report.agent_ids)
+    published = np.asarray(report.distance_matrix, dtype=np.float64).reshape(n, n)
+    np.testing.assert_allclose(published, matrix, rtol=0, atol=tol)
+    assert abs(report.snd - snd(matrix)) <= tol, (report.snd, snd(matrix))

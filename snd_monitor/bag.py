@@ -1,0 +1,688 @@
+"""rosbag2 I/O for snd_monitor without rosbag2: typestore, tolerant reading, writing (rosbags 0.11.9 + mcap).
+
+Pure Python (rosbags, mcap, numpy); never imports rclpy. Facts this follows: /work/shared/reference/ros2.md §5.
+
+* Reading: ``BagReader(path)`` opens a rosbag2 directory (``metadata.yaml`` + sqlite3 ``.db3`` or ``.mcap`` files,
+  as Jazzy writes them), a bare ``.mcap`` or ``.db3`` file, or a rosbag2 directory whose ``metadata.yaml`` is
+  missing (a recorder that was killed). It reads with rosbags; when rosbags cannot open a storage file (truncated,
+  no MCAP footer, malformed sqlite pages) or fails half-way, a tolerant scanner reads what it can (MCAP records in
+  file order, skipping unreadable chunks; sqlite rows in rowid order) and every loss is written to
+  ``reader.problems``. Nothing already read is dropped.
+* Types: message definitions come from the bag first (MCAP schemas, sqlite ``message_definitions``); a type the
+  bag does not define falls back to the ``.msg`` files shipped in ``share/snd_msgs/msg`` (ament index, else the
+  repo's ``msg_defs/msg``), other ament-indexed packages' ``share/<pkg>/msg``, then rosbags' ROS2_JAZZY store.
+  Topics whose type resolves nowhere are listed in ``reader.unknown_topics`` and skipped.
+* Fast path: ``decode_policy_evaluation`` decodes snd_msgs/PolicyEvaluation CDR with ``struct``/numpy (the
+  rosbags deserialiser is the bottleneck of an analysis). It is used only when the bag's PolicyEvaluation
+  definition hashes (RIHS01) to the shipped one; test_bag checks it equals rosbags' decoding.
+* Writing: ``BagWriter`` wraps ``rosbags.rosbag2.Writer`` (metadata version 9 as Jazzy writes it, offered QoS per
+  topic, sqlite3 or mcap storage).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sqlite3
+import struct
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SND_PACKAGE = "snd_msgs"
+POLICY_EVALUATION = "snd_msgs/msg/PolicyEvaluation"
+OBSERVATION = "snd_msgs/msg/Observation"
+SYSTEM_DIVERSITY = "snd_msgs/msg/SystemDiversity"
+ACTION_DISTRIBUTION = "snd_msgs/msg/ActionDistribution"
+
+STORAGE_SUFFIX = {".mcap": "mcap", ".db3": "sqlite3"}
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+SQLITE_MAGIC = b"SQLite format 3\x00"
+
+
+class BagError(ValueError):
+    """The path is not a readable bag (nothing usable could be opened)."""
+
+
+# --------------------------------------------------------------------------------------------------------------
+# message definitions and typestore
+
+
+def _repo_msg_dir() -> Path:
+    return Path(__file__).resolve().parents[1] / "msg_defs" / "msg"
+
+
+def package_msg_dir(package: str) -> Path | None:
+    """``share/<package>/msg`` of an ament-indexed package (None when not found). For snd_msgs, falls back to
+    the repository's ``msg_defs/msg`` so a source checkout works without a built workspace."""
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+    except ImportError:  # pragma: no cover - the venv always has it
+        get_package_share_directory = None
+    if get_package_share_directory is not None:
+        try:
+            path = Path(get_package_share_directory(package)) / "msg"
+            if path.is_dir():
+                return path
+        except (PackageNotFoundError, ValueError, KeyError, LookupError):
+            pass
+    if package == SND_PACKAGE and _repo_msg_dir().is_dir():
+        return _repo_msg_dir()
+    return None
+
+
+@lru_cache(maxsize=None)
+def shipped_msg_definitions(package: str = SND_PACKAGE) -> dict[str, str]:
+    """{'pkg/msg/Name': .msg text} of every message a package ships (empty when the package is not found)."""
+    directory = package_msg_dir(package)
+    if directory is None:
+        return {}
+    return {f"{package}/msg/{p.stem}": p.read_text() for p in sorted(directory.glob("*.msg"))}
+
+
+@lru_cache(maxsize=1)
+def _jazzy_store():
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def _field_type_names(fielddef) -> Iterator[str]:
+    """Names of the message types a rosbags fielddef refers to (nested, arrays, sequences)."""
+    from rosbags.interfaces import Nodetype
+
+    _consts, fields = fielddef
+    for _name, desc in fields:
+        node, rest = desc
+        if node == Nodetype.NAME:
+            yield rest
+        elif node in (Nodetype.ARRAY, Nodetype.SEQUENCE):
+            (inner_node, inner), _n = rest
+            if inner_node == Nodetype.NAME:
+                yield inner
+
+
+def fallback_fielddefs(typename: str, have: set[str] | None = None) -> dict[str, Any]:
+    """rosbags fielddefs for ``typename`` and every type it needs, from shipped .msg files or the Jazzy store.
+
+    Order of preference: ``share/<pkg>/msg/<Name>.msg`` of the package (snd_msgs: also the repo's msg_defs), then
+    rosbags' ROS2_JAZZY store. Raises KeyError naming the first type found nowhere.
+    """
+    from rosbags.typesys import get_types_from_msg
+
+    have = set(have or ())
+    out: dict[str, Any] = {}
+    todo = [typename]
+    while todo:
+        name = todo.pop()
+        if name in out or name in have:
+            continue
+        pkg = name.split("/", 1)[0]
+        text = shipped_msg_definitions(pkg).get(name)
+        if text is not None:
+            defs = get_types_from_msg(text, name)
+        elif name in _jazzy_store().fielddefs:
+            defs = {name: _jazzy_store().fielddefs[name]}
+        else:
+            raise KeyError(name)
+        for key, value in defs.items():
+            if key not in out and key not in have:
+                out[key] = value
+                todo.extend(_field_type_names(value))
+    return out
+
+
+def snd_typestore():
+    """A ROS2_JAZZY typestore with every snd_msgs type (shipped definitions) registered."""
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    defs: dict[str, Any] = {}
+    for name in shipped_msg_definitions(SND_PACKAGE):
+        defs.update(fallback_fielddefs(name, set(store.fielddefs)))
+    if not defs:
+        raise BagError("snd_msgs message definitions not found (no share/snd_msgs/msg, no msg_defs/msg)")
+    store.register(defs)
+    return store
+
+
+@lru_cache(maxsize=1)
+def shipped_hash(typename: str = POLICY_EVALUATION) -> str:
+    """RIHS01 hash of a snd_msgs type as shipped (what rosidl generated; ros2.md §5.1 measured them identical)."""
+    return snd_typestore().hash_rihs01(typename)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# reading
+
+
+@dataclass
+class TopicInfo:
+    """One recorded topic. ``msgdef``: the bag's definition text ('' if the bag has none); ``count``: messages
+    per the bag's index (None when unknown, e.g. a recovered file); ``qos``: offered QoS profiles (rosbags Qos)."""
+
+    name: str
+    msgtype: str
+    count: int | None = None
+    msgdef: str = ""
+    msgdef_format: str = "ros2msg"
+    digest: str = ""
+    qos: list = field(default_factory=list)
+    type_source: str = ""  # 'bag', 'share/<pkg>', 'rosbags ROS2_JAZZY store' or '' (unknown)
+
+
+def _looks_like(path: Path) -> str | None:
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(16)
+    except OSError:
+        return None
+    if head.startswith(MCAP_MAGIC):
+        return "mcap"
+    if head.startswith(SQLITE_MAGIC):
+        return "sqlite3"
+    return None
+
+
+class BagReader:
+    """A tolerant reader of one recording (see the module docstring). Use as a context manager or call close().
+
+    Attributes: ``path``, ``label`` (name for tables/legends), ``storage`` ('mcap'|'sqlite3'), ``topics``
+    {name: TopicInfo}, ``message_count`` (int or None), ``problems`` (what could not be read, human readable),
+    ``unknown_topics`` {topic: msgtype} (skipped: no definition anywhere), ``messages_read``.
+    """
+
+    def __init__(self, path: str | os.PathLike, label: str | None = None):
+        self.path = Path(path)
+        self.label = label or (self.path.stem if self.path.is_file() else self.path.name) or str(self.path)
+        self.problems: list[str] = []
+        self.topics: dict[str, TopicInfo] = {}
+        self.unknown_topics: dict[str, str] = {}
+        self.messages_read = 0
+        self._reader = None  # rosbags Reader when it opened
+        self._files: list[Path] = []  # storage files for the scanner
+        self.storage = ""
+        self._store = None
+        self._open()
+
+    # -- opening -----------------------------------------------------------------------------------------------
+
+    def _open(self) -> None:
+        from rosbags.rosbag2 import Reader
+
+        path = self.path
+        if not path.exists():
+            raise BagError(f"{path}: no such file or directory")
+        if path.is_dir():
+            files = sorted(p for p in path.iterdir() if p.suffix in STORAGE_SUFFIX and p.is_file())
+            if not (path / "metadata.yaml").exists():
+                if not files:
+                    raise BagError(f"{path}: not a rosbag2 directory (no metadata.yaml and no .mcap/.db3 files)")
+                self.problems.append(f"{path}: metadata.yaml missing (recorder killed?); reading "
+                                     f"{', '.join(p.name for p in files)} directly")
+                self._files = files
+                self._open_files_directly()
+                return
+            self._files = files
+        else:
+            kind = _looks_like(path)
+            if kind is None:
+                raise BagError(f"{path}: not a bag (neither a rosbag2 directory nor an MCAP or sqlite3 file)")
+            if path.suffix not in STORAGE_SUFFIX:
+                raise BagError(f"{path}: a {kind} file must end in {'.mcap' if kind == 'mcap' else '.db3'}")
+            self._files = [path]
+        try:
+            reader = Reader(path)
+            reader.open()
+        except Exception as err:  # rosbags: ReaderError, FileNotFoundError, yaml errors...
+            self.problems.append(f"{path}: rosbags could not open it ({err}); scanning storage files directly")
+            if not self._files:
+                raise BagError(f"{path}: {err}") from None
+            self._open_files_directly()
+            return
+        self._reader = reader
+        first = self._files[0] if self._files else path
+        self.storage = STORAGE_SUFFIX.get(first.suffix, "")
+        for conn in reader.connections:
+            info = self.topics.get(conn.topic)
+            if info is None:
+                fmt = getattr(conn.msgdef.format, "name", "NONE")
+                self.topics[conn.topic] = TopicInfo(
+                    name=conn.topic, msgtype=conn.msgtype, count=conn.msgcount, msgdef=conn.msgdef.data or "",
+                    msgdef_format={"MSG": "ros2msg", "IDL": "ros2idl"}.get(fmt, ""), digest=conn.digest or "",
+                    qos=list(getattr(conn.ext, "offered_qos_profiles", []) or []))
+            else:
+                info.count = (info.count or 0) + conn.msgcount
+        self.message_count = reader.message_count
+
+    def _open_files_directly(self) -> None:
+        """Scanner mode: collect topics from every storage file (records up to the first unreadable byte)."""
+        self._reader = None
+        self.storage = STORAGE_SUFFIX.get(self._files[0].suffix, "")
+        readable = False
+        for file in self._files:
+            try:
+                for _ in self._scan_file(file, collect_only=True):
+                    pass
+                readable = True
+            except BagError as err:
+                self.problems.append(str(err))
+        if not readable:
+            raise BagError(f"{self.path}: nothing readable ({'; '.join(self.problems)})")
+        self.message_count = None
+
+    # -- types -------------------------------------------------------------------------------------------------
+
+    @property
+    def typestore(self):
+        """rosbags typestore for this bag (built on first use; see the module docstring)."""
+        if self._store is None:
+            self._build_typestore()
+        return self._store
+
+    def _build_typestore(self) -> None:
+        from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+
+        store = get_typestore(Stores.EMPTY)
+        for info in self.topics.values():
+            if not info.msgdef or info.msgtype in store.fielddefs:
+                continue
+            try:
+                if info.msgdef_format == "ros2idl":
+                    sep = "=" * 80 + "\n"
+                    defs = {}
+                    parts = info.msgdef.split(sep)[1:] if info.msgdef.startswith(sep + "IDL: ") else [info.msgdef]
+                    for part in parts:
+                        defs.update(get_types_from_idl(part.split("\n", 1)[1] if part.startswith("IDL: ")
+                                                       else part))
+                else:
+                    defs = get_types_from_msg(info.msgdef, info.msgtype)
+                defs = {k: v for k, v in defs.items() if k not in store.fielddefs}
+                store.register(defs)
+                info.type_source = "bag"
+            except Exception as err:  # unparsable (e.g. a .srv with '---'), conflicting definitions
+                self.problems.append(f"topic {info.name}: the bag's definition of {info.msgtype} is unusable "
+                                     f"({type(err).__name__}: {err}); trying shipped definitions")
+        for info in self.topics.values():
+            if info.msgtype in store.fielddefs and info.type_source:
+                continue
+            if info.msgtype in store.fielddefs:  # defined as a dependency of another topic's type
+                info.type_source = "bag"
+                continue
+            try:
+                defs = fallback_fielddefs(info.msgtype, set(store.fielddefs))
+                store.register(defs)
+            except KeyError as missing:
+                self.unknown_topics[info.name] = info.msgtype
+                self.problems.append(f"topic {info.name}: type {info.msgtype} unknown (no definition in the "
+                                     f"bag or installed; missing {missing}); skipped")
+                continue
+            except Exception as err:
+                self.unknown_topics[info.name] = info.msgtype
+                self.problems.append(f"topic {info.name}: type {info.msgtype} unusable ({err}); skipped")
+                continue
+            pkg = info.msgtype.split("/", 1)[0]
+            info.type_source = (f"share/{pkg}" if info.msgtype in shipped_msg_definitions(pkg)
+                                else "rosbags ROS2_JAZZY store")
+        for info in self.topics.values():
+            if info.digest and info.name not in self.unknown_topics:
+                try:
+                    have = store.hash_rihs01(info.msgtype)
+                except Exception:  # pragma: no cover - exotic definitions
+                    continue
+                if have != info.digest:
+                    self.problems.append(f"topic {info.name}: {info.msgtype} definition hash {have} differs "
+                                         f"from the recorded {info.digest}; decoding with the definition anyway")
+        self._store = store
+
+    def topics_of_type(self, msgtype: str) -> list[str]:
+        """Topic names recorded with ``msgtype`` (sorted)."""
+        return sorted(t for t, info in self.topics.items() if info.msgtype == msgtype)
+
+    def fast_policy_evaluation(self, topic: str) -> bool:
+        """True when ``topic``'s PolicyEvaluation definition is the shipped one, so the numpy decoder applies."""
+        info = self.topics.get(topic)
+        if info is None or info.msgtype != POLICY_EVALUATION or topic in self.unknown_topics:
+            return False
+        try:
+            return self.typestore.hash_rihs01(POLICY_EVALUATION) == shipped_hash(POLICY_EVALUATION)
+        except Exception:
+            return False
+
+    def deserialize(self, raw: bytes | memoryview, msgtype: str):
+        """rosbags CDR deserialisation with this bag's typestore (raises on malformed data)."""
+        return self.typestore.deserialize_cdr(raw, msgtype)
+
+    # -- messages ----------------------------------------------------------------------------------------------
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
+        """Yield (topic, log time ns, raw CDR bytes) for ``topics`` (default: every topic of a known type).
+
+        Never raises for damaged storage: what cannot be read is appended to ``problems`` and the iteration
+        continues with the scanner (messages after the last one read) or ends.
+        """
+        _ = self.typestore  # resolve types first, so unknown topics are skipped
+        wanted = set(self.topics) if topics is None else set(topics)
+        wanted -= set(self.unknown_topics)
+        if not wanted:
+            return
+        last_t: int | None = None
+        if self._reader is not None:
+            conns = [c for c in self._reader.connections if c.topic in wanted]
+            try:
+                for conn, t_ns, raw in self._reader.messages(connections=conns):
+                    last_t = t_ns
+                    self.messages_read += 1
+                    yield conn.topic, t_ns, raw
+                return
+            except Exception as err:
+                self.problems.append(f"{self.path}: read failed after {self.messages_read} messages "
+                                     f"({type(err).__name__}: {err}); scanning the rest directly")
+        for file in self._files:
+            try:
+                for topic, t_ns, raw in self._scan_file(file):
+                    if topic in wanted and (last_t is None or t_ns > last_t):
+                        self.messages_read += 1
+                        yield topic, t_ns, raw
+            except BagError as err:
+                self.problems.append(str(err))
+
+    def _scan_file(self, file: Path, collect_only: bool = False) -> Iterator[tuple[str, int, bytes]]:
+        kind = _looks_like(file)
+        if kind == "mcap":
+            yield from self._scan_mcap(file, collect_only)
+        elif kind == "sqlite3":
+            yield from self._scan_sqlite(file, collect_only)
+        else:
+            raise BagError(f"{file}: neither MCAP nor sqlite3 (bad magic bytes)")
+
+    def _add_topic(self, name: str, msgtype: str, msgdef: str, fmt: str, digest: str = "") -> None:
+        if name not in self.topics:
+            self.topics[name] = TopicInfo(name=name, msgtype=msgtype, msgdef=msgdef, msgdef_format=fmt,
+                                          digest=digest)
+
+    def _scan_mcap(self, file: Path, collect_only: bool) -> Iterator[tuple[str, int, bytes]]:
+        """MCAP records in file order up to the first unreadable byte; an unreadable chunk is skipped."""
+        from mcap.records import Channel, Chunk, Message, Schema
+        from mcap.stream_reader import StreamReader, breakup_chunk
+
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, tuple[str, str]] = {}
+        count = 0
+        with file.open("rb") as fh:
+            reader = StreamReader(fh, emit_chunks=True, record_size_limit=1 << 31)
+            records = reader.records
+            while True:
+                try:
+                    record = next(records)
+                except StopIteration:
+                    break
+                except Exception as err:
+                    if not collect_only:
+                        self.problems.append(f"{file}: unreadable after {count} messages ({type(err).__name__}: "
+                                             f"{err}); the rest of the file is lost")
+                    break
+                inner = [record]
+                if isinstance(record, Chunk):
+                    try:
+                        inner = breakup_chunk(record, validate_crc=True)
+                    except Exception as err:
+                        if not collect_only:
+                            self.problems.append(f"{file}: a chunk ({record.message_start_time}.."
+                                                 f"{record.message_end_time} ns) is unreadable "
+                                                 f"({type(err).__name__}: {err}); skipped")
+                        continue
+                for rec in inner:
+                    if isinstance(rec, Schema):
+                        schemas[rec.id] = rec
+                    elif isinstance(rec, Channel):
+                        schema = schemas.get(rec.schema_id)
+                        if schema is not None:
+                            fmt = "ros2idl" if schema.encoding == "ros2idl" else "ros2msg"
+                            self._add_topic(rec.topic, schema.name, schema.data.decode(errors="replace"), fmt)
+                        channels[rec.id] = (rec.topic, schema.name if schema else "")
+                    elif isinstance(rec, Message):
+                        count += 1
+                        if not collect_only and rec.channel_id in channels:
+                            yield channels[rec.channel_id][0], rec.log_time, rec.data
+        if count == 0 and not channels:
+            raise BagError(f"{file}: no readable MCAP records")
+
+    def _scan_sqlite(self, file: Path, collect_only: bool) -> Iterator[tuple[str, int, bytes]]:
+        """sqlite rows in rowid order up to the first unreadable page.
+
+        A truncated file still claims its full page count in the header (offset 28), and sqlite then reports the
+        whole image as malformed; a temporary copy with the count set to the pages present reads up to the cut.
+        """
+        tmp = None
+        page_size = 0
+        with file.open("rb") as fh:
+            header = fh.read(100)
+        if len(header) == 100:
+            page_size = int.from_bytes(header[16:18], "big")
+            page_size = 65536 if page_size == 1 else page_size
+        claimed = int.from_bytes(header[28:32], "big") if len(header) == 100 else 0
+        present = file.stat().st_size // page_size if page_size else 0
+        source = file
+        if page_size and claimed > present:
+            import tempfile
+
+            tmp = tempfile.TemporaryDirectory(prefix="snd_bag_")
+            source = Path(tmp.name) / file.name
+            with file.open("rb") as src, source.open("wb") as dst:
+                dst.write(src.read(present * page_size))
+            with source.open("r+b") as dst:
+                dst.seek(28)
+                dst.write(present.to_bytes(4, "big"))
+            if not collect_only:
+                self.problems.append(f"{file}: truncated ({present} of {claimed} sqlite pages present)")
+        try:
+            db = sqlite3.connect(f"file:{source}?mode=ro&immutable=1", uri=True)
+        except sqlite3.Error as err:
+            raise BagError(f"{file}: sqlite cannot open it ({err})") from None
+        try:
+            try:
+                topic_rows = db.execute("SELECT id, name, type FROM topics").fetchall()
+            except sqlite3.Error as err:
+                raise BagError(f"{file}: topics table unreadable ({err})") from None
+            defs: dict[str, tuple[str, str, str]] = {}
+            try:
+                for name, enc, text, digest in db.execute(
+                        "SELECT topic_type, encoding, encoded_message_definition, type_description_hash "
+                        "FROM message_definitions"):
+                    defs[name] = (text, enc, digest)
+            except sqlite3.Error:
+                pass  # pre-v8 bags have no definitions; fall back to shipped ones
+            names = {}
+            for tid, name, msgtype in topic_rows:
+                text, enc, digest = defs.get(msgtype, ("", "ros2msg", ""))
+                self._add_topic(name, msgtype, text, enc or "ros2msg", digest)
+                names[tid] = name
+            if collect_only:
+                return
+            count = 0
+            try:
+                for tid, t_ns, data in db.execute("SELECT topic_id, timestamp, data FROM messages ORDER BY id"):
+                    count += 1
+                    if tid in names:
+                        yield names[tid], t_ns, data
+            except sqlite3.Error as err:
+                self.problems.append(f"{file}: unreadable after {count} rows ({err}); the rest is lost")
+        finally:
+            db.close()
+            if tmp is not None:
+                tmp.cleanup()
+
+    def close(self) -> None:
+        if self._reader is not None:
+            try:
+                self._reader.close()
+            finally:
+                self._reader = None
+
+    def __enter__(self) -> BagReader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------------------------------------------
+# fast PolicyEvaluation decoding
+
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_HEADER = struct.Struct("<iII")  # stamp.sec, stamp.nanosec, frame_id length
+
+
+class CdrError(ValueError):
+    """Malformed CDR payload."""
+
+
+def decode_policy_evaluation(raw: bytes | memoryview) -> tuple[str, list[tuple[str, int, np.ndarray, np.ndarray]]]:
+    """snd_msgs/PolicyEvaluation from little-endian XCDR1 bytes -> (agent_id, [(observed_agent_id,
+    observation_step, mean float32[A], std float32[A]), ...]); header skipped.
+
+    Layout (OMG CDR, alignment relative to the byte after the 4-byte encapsulation header): Header{int32 sec,
+    uint32 nanosec, string frame_id}, string agent_id, uint32 count, then per ActionDistribution: string, pad to 8,
+    uint64 observation_step, uint32 n + n float32 (mean), uint32 n + n float32 (std). Strings are uint32 length
+    (including the NUL) + bytes. Raises CdrError on anything out of bounds or a big-endian payload.
+    """
+    buf = bytes(raw) if not isinstance(raw, bytes) else raw
+    size = len(buf)
+    if size < 16 or buf[1] != 1:
+        raise CdrError("not a little-endian CDR payload" if size >= 2 else "payload too short")
+    base = 4
+    try:
+        _sec, _nsec, n = _HEADER.unpack_from(buf, base)
+        pos = 12 + n  # relative offset after frame_id
+        pos += -pos & 3
+        (n,) = _U32.unpack_from(buf, base + pos)
+        start = base + pos + 4
+        if n == 0 or start + n > size:
+            raise CdrError("agent_id out of bounds")
+        agent_id = buf[start:start + n - 1].decode()
+        pos += 4 + n
+        pos += -pos & 3
+        (count,) = _U32.unpack_from(buf, base + pos)
+        pos += 4
+        if count > (size - base - pos) // 24:
+            raise CdrError(f"distribution count {count} exceeds the payload")
+        dists = []
+        frombuffer = np.frombuffer
+        for _ in range(count):
+            pos += -pos & 3
+            (n,) = _U32.unpack_from(buf, base + pos)
+            start = base + pos + 4
+            if n == 0 or start + n > size:
+                raise CdrError("observed_agent_id out of bounds")
+            observed = buf[start:start + n - 1].decode()
+            pos += 4 + n
+            pos += -pos & 7
+            (step,) = _U64.unpack_from(buf, base + pos)
+            pos += 8
+            (n,) = _U32.unpack_from(buf, base + pos)
+            pos += 4
+            if base + pos + 4 * n > size:
+                raise CdrError("mean out of bounds")
+            mean = frombuffer(buf, "<f4", n, base + pos)
+            pos += 4 * n
+            (m,) = _U32.unpack_from(buf, base + pos)
+            pos += 4
+            if base + pos + 4 * m > size:
+                raise CdrError("std out of bounds")
+            std = frombuffer(buf, "<f4", m, base + pos)
+            pos += 4 * m
+            dists.append((observed, step, mean, std))
+    except struct.error as err:
+        raise CdrError(f"truncated payload ({err})") from None
+    except UnicodeDecodeError as err:
+        raise CdrError(f"string is not UTF-8 ({err})") from None
+    return agent_id, dists
+
+
+# --------------------------------------------------------------------------------------------------------------
+# writing
+
+STORAGE_CHOICES = ("mcap", "sqlite3")
+
+
+def qos_profile(reliable: bool = True, transient_local: bool = False, depth: int = 10, keep_all: bool = False):
+    """A rosbags Qos (for ``offered_qos_profiles``) from the four settings that matter for playback."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    inf = QosTime(0, 0)  # 0 s = the RMW default (infinite), as rclpy's default QoSProfile has it
+    return Qos(QosHistory.KEEP_ALL if keep_all else QosHistory.KEEP_LAST, int(depth),
+               QosReliability.RELIABLE if reliable else QosReliability.BEST_EFFORT,
+               QosDurability.TRANSIENT_LOCAL if transient_local else QosDurability.VOLATILE,
+               inf, inf, QosLiveliness.AUTOMATIC, inf, False)
+
+
+class BagWriter:
+    """Write a rosbag2 directory (metadata version 9, like Jazzy) with rosbags. Context manager.
+
+    ``add_topic(topic, msgtype, qos=[...])`` registers a topic (definition from ``typestore``, default: the
+    Jazzy store + snd_msgs + other ament-indexed packages' shipped .msg files); ``write(topic, t_ns, data)`` takes
+    raw CDR bytes (as an rclpy raw subscription delivers them) or a rosbags message object.
+    """
+
+    def __init__(self, path: str | os.PathLike, storage: str = "mcap", typestore=None):
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        if storage not in STORAGE_CHOICES:
+            raise ValueError(f"storage must be one of {STORAGE_CHOICES}, got {storage!r}")
+        self.path = Path(path)
+        if self.path.exists():
+            raise ValueError(f"{self.path} exists already; rosbag2 writers never overwrite")
+        self.storage = storage
+        self.typestore = typestore if typestore is not None else snd_typestore()
+        plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+        self._writer = Writer(self.path, version=9, storage_plugin=plugin)
+        self._writer.open()
+        self._conns: dict[str, Any] = {}
+        self.counts: dict[str, int] = {}
+        self.closed = False
+
+    def ensure_type(self, msgtype: str) -> None:
+        """Register ``msgtype`` (and dependencies) in the typestore from shipped definitions if missing."""
+        if msgtype not in self.typestore.fielddefs:
+            self.typestore.register(fallback_fielddefs(msgtype, set(self.typestore.fielddefs)))
+
+    def add_topic(self, topic: str, msgtype: str, qos: Sequence = ()) -> None:
+        if topic in self._conns:
+            raise ValueError(f"topic {topic} already added")
+        self.ensure_type(msgtype)
+        self._conns[topic] = self._writer.add_connection(topic, msgtype, typestore=self.typestore,
+                                                         offered_qos_profiles=list(qos))
+        self.counts[topic] = 0
+
+    def has_topic(self, topic: str) -> bool:
+        return topic in self._conns
+
+    def write(self, topic: str, t_ns: int, data) -> None:
+        conn = self._conns[topic]
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            data = self.typestore.serialize_cdr(data, conn.msgtype)
+        self._writer.write(conn, int(t_ns), data)
+        self.counts[topic] += 1
+
+    def close(self) -> None:
+        """Close the storage and write metadata.yaml (idempotent)."""
+        if not self.closed:
+            self.closed = True
+            self._writer.close()
+
+    def __enter__(self) -> BagWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def topic_matches(topic: str, patterns: Sequence[str]) -> bool:
+    """True if ``topic`` fully matches one of the regular expressions."""
+    return any(re.fullmatch(p, topic) for p in patterns)

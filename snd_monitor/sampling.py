@@ -1,0 +1,333 @@
+"""Pure sample assembler: joins per-policy distributions into SND samples, keyed exactly on the observation.
+
+A *sample* (paper Sec. "Observation Sampling for Distance Evaluation") is one observation o_k^t, named by the
+key ``(observed_agent_id, step)``, on which every policy of the team has reported its diagonal Gaussian. The
+assembler gathers entries ``(policy_id, observed_agent_id, step, mean[A], std[A])`` as they arrive from any
+number of sources in any order and returns a :class:`Sample` the moment the last policy of the team reports
+on a key. Matching is exact on the key, so no clocks are involved. No ROS imports (used live by the monitor
+and offline on rosbags).
+
+Rules (each rejection raises :class:`Rejected` and is counted in ``rejections[reason]``; state is unchanged):
+
+* ``malformed``: mean/std not 1-D numeric of equal non-zero length, a negative or non-int step, ids not str.
+* ``unknown_policy``: policy_id not in the team. ``unknown_observed_agent``: observed id not observable
+  (default: the team; ``set_team(..., observable=...)`` widens it, e.g. to agents whose policy is silent).
+* ``non_finite`` (NaN/Inf in mean or std), ``negative_std``.
+* ``action_dim_mismatch``: A differs from the team's (``action_dim``, fixed by the constructor or by the first
+  accepted entry; kept across resets).
+* ``duplicate``: this policy already reported this key (pending, or in a sample that completed).
+* ``stale``: too old to complete: step more than ``max_pending_steps`` behind the newest step; a key whose
+  sample already completed without this policy (e.g. a policy that rejoins late); or an entry that continues
+  the episode before a reset (from a stream that has not reset yet).
+
+Out-of-order steps are normal (entries from different policies interleave, batches mix steps): any entry not
+older than the horizon is accepted.
+
+Reset detection: each (policy, observed agent) stream is delivered in order by DDS, so a stream whose step
+jumps back by more than ``reset_jump`` steps is a simulation reset. Then ``resets`` and ``episode`` go up,
+pending entries are discarded (counted in ``discarded_by_reset``), the step horizon restarts at the new step,
+``on_reset(previous_newest_step, new_step)`` is called if given, and every later :class:`Sample` carries the
+new ``episode`` number (the monitor starts a new window when it changes). Streams that have not jumped back
+yet are still reporting the old episode: their entries are rejected as ``stale`` until they jump back too, or
+until the new episode is ``max_pending_steps`` old (then old stream state is forgotten, so a policy restarted
+in the meantime is accepted).
+
+Expiry: a pending (incomplete) sample whose step falls more than ``max_pending_steps`` behind the newest
+accepted step leaves, counted in ``expired`` (and per missing policy in ``expired_missing``). This runs on
+every ``add`` that advances the newest step and on :meth:`expire`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["REASONS", "Rejected", "Sample", "SampleAssembler"]
+
+REASONS = ("non_finite", "negative_std", "action_dim_mismatch", "unknown_observed_agent", "unknown_policy",
+           "duplicate", "stale", "malformed")
+
+
+class Rejected(ValueError):
+    """An entry the assembler refused: ``reason`` (one of :data:`REASONS`) and ``detail`` (what, whose)."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One observation with every team policy's distribution on it.
+
+    key = (observed_agent_id, step); agent_ids = the policies (team order at completion); mean/std float64
+    [n, A], row i = policy agent_ids[i]; episode counts resets seen before this sample (0 = first episode).
+    """
+
+    key: tuple[str, int]
+    step: int
+    agent_ids: tuple[str, ...]
+    mean: np.ndarray
+    std: np.ndarray
+    episode: int = 0
+
+    @property
+    def observed_agent_id(self) -> str:
+        return self.key[0]
+
+
+@dataclass
+class _Pending:
+    step: int
+    rows: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+
+class SampleAssembler:
+    """Exact N-way join of policy evaluations into :class:`Sample` objects (see the module docstring)."""
+
+    def __init__(self, team: Sequence[str] | None = None, max_pending_steps: int = 50, *,
+                 action_dim: int | None = None, reset_jump: int = 5,
+                 on_reset: Callable[[int, int], None] | None = None):
+        for name, value, low in (("max_pending_steps", max_pending_steps, 1), ("reset_jump", reset_jump, 0)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+        if action_dim is not None and (isinstance(action_dim, bool)
+                                       or not isinstance(action_dim, (int, np.integer)) or action_dim < 1):
+            raise ValueError(f"action_dim must be None or an int >= 1, got {action_dim!r}")
+        self.max_pending_steps = int(max_pending_steps)
+        self.reset_jump = int(reset_jump)
+        self.action_dim = None if action_dim is None else int(action_dim)
+        self.on_reset = on_reset
+        self.team: tuple[str, ...] = ()
+        self.observable: frozenset[str] = frozenset()
+        self.rejections: Counter[str] = Counter()
+        self.expired = 0
+        self.expired_missing: Counter[str] = Counter()
+        self.completed = 0
+        self.resets = 0
+        self.discarded_by_reset = 0
+        self.episode = 0
+        self.newest_step: int | None = None
+        self._episode_start: int | None = None
+        self._pending: dict[tuple[str, int], _Pending] = {}
+        self._by_step: dict[int, set[tuple[str, int]]] = {}
+        self._done: dict[tuple[str, int], frozenset[str]] = {}  # completed keys -> policies in the sample
+        self._done_by_step: dict[int, list[tuple[str, int]]] = {}
+        # (policy, observed agent) -> (episode, last step) of that stream
+        self._streams: dict[tuple[str, str], tuple[int, int]] = {}
+        self._old_streams = False  # streams from an earlier episode may exist
+        if team is not None:
+            self.set_team(team)
+
+    # -- team ------------------------------------------------------------------------------------------------
+
+    @property
+    def pending(self) -> int:
+        """Number of incomplete samples waiting for more policies."""
+        return len(self._pending)
+
+    def set_team(self, agent_ids: Iterable[str], observable: Iterable[str] | None = None) -> list[Sample]:
+        """Set the policies whose evaluations make a sample complete (order = row order of samples).
+
+        ``observable`` (default: the team) are the valid observed agent ids. Entries of policies that left
+        are dropped from pending samples, pending samples of observed agents that are no longer observable
+        are discarded, policies that left forget their stream state, and pending samples that the smaller
+        team now completes are returned (oldest step first).
+        """
+        team = tuple(dict.fromkeys(str(a) for a in agent_ids))
+        obs = frozenset(team) | (frozenset() if observable is None else frozenset(str(a) for a in observable))
+        left = set(self.team) - set(team)
+        self.team = team
+        self.observable = obs
+        for stream in [s for s in self._streams if s[0] in left or s[1] not in obs]:
+            del self._streams[stream]
+        completed: list[Sample] = []
+        members = set(team)
+        for key in sorted(self._pending, key=lambda k: (self._pending[k].step, k)):
+            entry = self._pending[key]
+            if key[0] not in obs:
+                self._drop_pending(key)
+                continue
+            for pid in [p for p in entry.rows if p not in members]:
+                del entry.rows[pid]
+            if members and members.issubset(entry.rows):
+                completed.append(self._complete(key))
+            elif not entry.rows:
+                self._drop_pending(key)
+        return completed
+
+    # -- entries ---------------------------------------------------------------------------------------------
+
+    def _reject(self, reason: str, detail: str) -> Rejected:
+        self.rejections[reason] += 1
+        return Rejected(reason, detail)
+
+    def add(self, policy_id: str, observed_agent_id: str, step: int, mean, std) -> list[Sample]:
+        """Add one policy's distribution on one observation; returns the samples it completed (0 or 1).
+
+        Raises :class:`Rejected` (counted) for a bad entry; nothing gathered before is changed by a rejection.
+        """
+        if not isinstance(policy_id, str) or not isinstance(observed_agent_id, str):
+            raise self._reject("malformed", f"ids must be str, got policy {policy_id!r}, observed "
+                                            f"{observed_agent_id!r}")
+        who = f"policy {policy_id!r} on {observed_agent_id!r} step {step!r}"
+        if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
+            raise self._reject("malformed", f"{who}: step must be an int >= 0")
+        step = int(step)
+        try:
+            mu = np.asarray(mean, dtype=np.float64)
+            sd = np.asarray(std, dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            raise self._reject("malformed", f"{who}: mean/std not numeric ({err})") from err
+        if mu.ndim != 1 or sd.shape != mu.shape or mu.size == 0:
+            raise self._reject("malformed", f"{who}: mean {mu.shape} and std {sd.shape} must be equal "
+                                            "non-empty 1-D vectors")
+        if policy_id not in self.team:
+            raise self._reject("unknown_policy", f"{who}: {policy_id!r} is not on the team {list(self.team)}")
+        if observed_agent_id not in self.observable:
+            raise self._reject("unknown_observed_agent", f"{who}: {observed_agent_id!r} is not on the team "
+                                                         f"{sorted(self.observable)}")
+        total = float(mu.sum() + sd.sum())
+        if not math.isfinite(total) and not (np.isfinite(mu).all() and np.isfinite(sd).all()):
+            raise self._reject("non_finite", f"{who}: mean {mu.tolist()} std {sd.tolist()}")
+        if (sd < 0).any():
+            raise self._reject("negative_std", f"{who}: std {sd.tolist()}")
+        if self.action_dim is not None and mu.size != self.action_dim:
+            raise self._reject("action_dim_mismatch", f"{who}: {mu.size} action dimensions, the team has "
+                                                      f"{self.action_dim}")
+        key = (observed_agent_id, step)
+        stream = (policy_id, observed_agent_id)
+        reset_here = False
+        last = self._streams.get(stream)
+        if last is not None:
+            last_episode, last_step = last
+            jumped_back = step + self.reset_jump < last_step
+            if last_episode == self.episode:
+                reset_here = jumped_back
+            elif not jumped_back:
+                young = (self.newest_step is not None and self._episode_start is not None
+                         and self.newest_step - self._episode_start <= self.max_pending_steps)
+                if young:
+                    raise self._reject("stale", f"{who}: continues the episode before the reset at step "
+                                                f"{self._episode_start} (this stream has not reset yet)")
+        if not reset_here:
+            if self.newest_step is not None and step < self.newest_step - self.max_pending_steps:
+                raise self._reject("stale", f"{who}: more than {self.max_pending_steps} steps behind the "
+                                            f"newest step {self.newest_step}")
+            done = self._done.get(key)
+            if done is not None:
+                if policy_id in done:
+                    raise self._reject("duplicate", f"{who}: already reported (sample completed)")
+                raise self._reject("stale", f"{who}: the sample already completed without this policy")
+            entry = self._pending.get(key)
+            if entry is not None and policy_id in entry.rows:
+                raise self._reject("duplicate", f"{who}: already reported")
+        # ---- accepted: mutate from here on
+        if self.action_dim is None:
+            self.action_dim = int(mu.size)
+        if reset_here:
+            self._start_episode(step)
+        self._streams[stream] = (self.episode, step)
+        entry = self._pending.get(key)
+        if entry is None:
+            entry = self._pending[key] = _Pending(step)
+            self._by_step.setdefault(step, set()).add(key)
+        entry.rows[policy_id] = (mu, sd)
+        out: list[Sample] = []
+        if len(entry.rows) == len(self.team):
+            out.append(self._complete(key))
+        if self.newest_step is None or step > self.newest_step:
+            self.newest_step = step
+            if self._episode_start is None:
+                self._episode_start = step
+            self._expire_below(step - self.max_pending_steps)
+        if (self._old_streams and self._episode_start is not None
+                and self.newest_step - self._episode_start > self.max_pending_steps):
+            self._forget_old_streams()
+        return out
+
+    def expire(self, newest_step: int | None = None) -> int:
+        """Expire incomplete samples more than ``max_pending_steps`` behind ``newest_step`` (default: the
+        newest accepted step; a larger value advances it). Returns how many expired now."""
+        if newest_step is not None:
+            newest_step = int(newest_step)
+            if self.newest_step is None or newest_step > self.newest_step:
+                self.newest_step = newest_step
+        if self.newest_step is None:
+            return 0
+        return self._expire_below(self.newest_step - self.max_pending_steps)
+
+    def clear(self) -> None:
+        """Forget all pending and completed keys and stream state (team, action_dim, counters stay)."""
+        self._pending.clear()
+        self._by_step.clear()
+        self._done.clear()
+        self._done_by_step.clear()
+        self._streams.clear()
+        self._old_streams = False
+        self.newest_step = None
+        self._episode_start = None
+
+    # -- internals -------------------------------------------------------------------------------------------
+
+    def _complete(self, key: tuple[str, int]) -> Sample:
+        entry = self._pending.pop(key)
+        self._unindex(key, entry.step)
+        mean = np.stack([entry.rows[p][0] for p in self.team])
+        std = np.stack([entry.rows[p][1] for p in self.team])
+        self._done[key] = frozenset(self.team)
+        self._done_by_step.setdefault(entry.step, []).append(key)
+        self.completed += 1
+        return Sample(key, entry.step, self.team, mean, std, self.episode)
+
+    def _unindex(self, key, step) -> None:
+        keys = self._by_step.get(step)
+        if keys is not None:
+            keys.discard(key)
+            if not keys:
+                del self._by_step[step]
+
+    def _drop_pending(self, key) -> None:
+        entry = self._pending.pop(key)
+        self._unindex(key, entry.step)
+
+    def _expire_below(self, cutoff: int) -> int:
+        count = 0
+        for step in [s for s in self._by_step if s < cutoff]:
+            for key in self._by_step.pop(step):
+                entry = self._pending.pop(key)
+                for pid in self.team:
+                    if pid not in entry.rows:
+                        self.expired_missing[pid] += 1
+                count += 1
+        for step in [s for s in self._done_by_step if s < cutoff]:
+            for key in self._done_by_step.pop(step):
+                self._done.pop(key, None)
+        self.expired += count
+        return count
+
+    def _start_episode(self, step: int) -> None:
+        previous = self.newest_step
+        self.discarded_by_reset += len(self._pending)
+        self._pending.clear()
+        self._by_step.clear()
+        self._done.clear()
+        self._done_by_step.clear()
+        self.episode += 1
+        self.resets += 1
+        self._old_streams = True
+        self.newest_step = step
+        self._episode_start = step
+        if self.on_reset is not None:
+            self.on_reset(-1 if previous is None else previous, step)
+
+    def _forget_old_streams(self) -> None:
+        stale = [s for s, (ep, _) in self._streams.items() if ep != self.episode]
+        for s in stale:
+            del self._streams[s]
+        self._old_streams = False

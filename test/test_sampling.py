@@ -1,0 +1,230 @@
+"""SampleAssembler (snd_monitor.sampling): exact joins, rejection reasons, expiry, resets, team changes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from snd_monitor.sampling import REASONS, Rejected, SampleAssembler
+
+TEAM = ("a0", "a1", "a2")
+
+
+def dist(policy: str, observed: str, step: int, action_dim: int = 2):
+    """A distinct, reproducible (mean, std) per (policy, observation)."""
+    seed = hash((policy, observed, step)) % (2**32)
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=action_dim), rng.uniform(0.1, 1.0, size=action_dim)
+
+
+def feed(asm, policy, observed, step, **kw):
+    mean, std = dist(policy, observed, step, **kw)
+    return asm.add(policy, observed, step, mean, std)
+
+
+def full_step(asm, step, team=TEAM):
+    out = []
+    for p in team:
+        for k in team:
+            out += feed(asm, p, k, step)
+    return out
+
+
+def test_sample_completes_when_the_last_policy_reports_rows_in_team_order():
+    asm = SampleAssembler(TEAM)
+    assert feed(asm, "a2", "a1", 4) == []
+    assert feed(asm, "a0", "a1", 4) == []
+    assert asm.pending == 1
+    (sample,) = feed(asm, "a1", "a1", 4)
+    assert sample.key == ("a1", 4) and sample.step == 4 and sample.agent_ids == TEAM
+    assert sample.observed_agent_id == "a1" and sample.episode == 0
+    for row, p in enumerate(TEAM):
+        mean, std = dist(p, "a1", 4)
+        np.testing.assert_array_equal(sample.mean[row], mean)
+        np.testing.assert_array_equal(sample.std[row], std)
+    assert sample.mean.dtype == np.float64 and sample.mean.shape == (3, 2)
+    assert (asm.completed, asm.pending, asm.expired) == (1, 0, 0)
+
+
+@pytest.mark.parametrize("reason,args", [
+    ("non_finite", ("a0", "a1", 3, [np.nan, 0.0], [1.0, 1.0])),
+    ("non_finite", ("a0", "a1", 3, [0.0, 0.0], [np.inf, 1.0])),
+    ("negative_std", ("a0", "a1", 3, [0.0, 0.0], [1.0, -0.1])),
+    ("action_dim_mismatch", ("a0", "a1", 3, [0.0, 0.0, 0.0], [1.0, 1.0, 1.0])),
+    ("unknown_observed_agent", ("a0", "zz", 3, [0.0, 0.0], [1.0, 1.0])),
+    ("unknown_policy", ("zz", "a1", 3, [0.0, 0.0], [1.0, 1.0])),
+    ("malformed", ("a0", "a1", 3, [0.0, 0.0], [1.0])),
+    ("malformed", ("a0", "a1", 3, [], [])),
+    ("malformed", ("a0", "a1", -1, [0.0, 0.0], [1.0, 1.0])),
+    ("malformed", ("a0", "a1", 3, [[0.0, 0.0]], [[1.0, 1.0]])),
+    ("malformed", ("a0", "a1", 3, ["x", "y"], [1.0, 1.0])),
+])
+def test_each_bad_entry_is_rejected_counted_and_changes_nothing(reason, args):
+    asm = SampleAssembler(TEAM)
+    full_step(asm, 1)
+    feed(asm, "a1", "a1", 3)
+    feed(asm, "a2", "a1", 3)
+    before = (asm.pending, asm.completed, asm.newest_step, asm.action_dim)
+    with pytest.raises(Rejected) as info:
+        asm.add(*args)
+    assert info.value.reason == reason and reason in REASONS
+    assert isinstance(info.value, ValueError) and reason in str(info.value)
+    assert asm.rejections == {reason: 1}
+    assert (asm.pending, asm.completed, asm.newest_step, asm.action_dim) == before
+    # the pending sample still completes with the good entry
+    (sample,) = feed(asm, "a0", "a1", 3)
+    assert sample.key == ("a1", 3)
+
+
+def test_rejection_names_the_policy_and_observation():
+    asm = SampleAssembler(TEAM)
+    with pytest.raises(Rejected, match=r"policy 'a2' on 'a0' step 9"):
+        asm.add("a2", "a0", 9, [0.0, 0.0], [1.0, -1.0])
+
+
+def test_duplicates_pending_and_after_completion():
+    asm = SampleAssembler(TEAM)
+    feed(asm, "a0", "a0", 1)
+    with pytest.raises(Rejected) as info:
+        feed(asm, "a0", "a0", 1)
+    assert info.value.reason == "duplicate"
+    feed(asm, "a1", "a0", 1)
+    (sample,) = feed(asm, "a2", "a0", 1)
+    mean0, _ = dist("a0", "a0", 1)
+    np.testing.assert_array_equal(sample.mean[0], mean0)
+    with pytest.raises(Rejected) as info:
+        feed(asm, "a1", "a0", 1)
+    assert info.value.reason == "duplicate" and asm.rejections["duplicate"] == 2
+
+
+def test_out_of_order_steps_are_joined_exactly():
+    asm = SampleAssembler(TEAM)
+    order = [(p, k, s) for s in (5, 3, 4, 2) for p in TEAM for k in TEAM]
+    rng = np.random.default_rng(0)
+    rng.shuffle(order)
+    done = []
+    for p, k, s in order:
+        done += feed(asm, p, k, s)
+    assert sorted(x.key for x in done) == sorted((k, s) for s in (2, 3, 4, 5) for k in TEAM)
+    assert asm.rejections == {} and asm.resets == 0 and asm.pending == 0
+
+
+def test_stale_entries_and_expiry_with_missing_policy_counts():
+    asm = SampleAssembler(TEAM, max_pending_steps=10)
+    feed(asm, "a0", "a0", 0)
+    feed(asm, "a1", "a0", 0)  # a2 never reports on a0's observations for now
+    for s in (5, 10, 11):
+        for p in TEAM:
+            for k in TEAM:
+                if (p, k) != ("a2", "a0"):
+                    feed(asm, p, k, s)
+        if s == 10:
+            assert asm.expired == 0  # step 0 is exactly 10 behind: still waiting
+    assert asm.expired == 1 and asm.pending == 3 and asm.expired_missing == {"a2": 1}
+    with pytest.raises(Rejected) as info:
+        feed(asm, "a2", "a0", 0)
+    assert info.value.reason == "stale" and "behind the newest step 11" in info.value.detail
+    assert len(feed(asm, "a2", "a0", 5)) == 1  # in the horizon: late but fine
+    assert asm.expire() == 0
+    assert asm.expire(30) == 2 and asm.newest_step == 30 and asm.expired == 3 and asm.pending == 0
+    assert asm.expired_missing == {"a2": 3}
+
+
+def test_a_policy_late_for_a_sample_that_completed_without_it_is_stale_not_duplicate():
+    asm = SampleAssembler()
+    asm.set_team(("a0", "a1"), observable=TEAM)
+    feed(asm, "a0", "a2", 7)
+    assert len(feed(asm, "a1", "a2", 7)) == 1
+    asm.set_team(TEAM)
+    with pytest.raises(Rejected) as info:
+        feed(asm, "a2", "a2", 7)
+    assert info.value.reason == "stale" and "without this policy" in info.value.detail
+
+
+def test_reset_starts_a_new_episode_and_old_episode_stragglers_are_stale():
+    events = []
+    asm = SampleAssembler(TEAM, max_pending_steps=20, on_reset=lambda old, new: events.append((old, new)))
+    for s in range(100, 110):
+        full_step(asm, s)
+    feed(asm, "a0", "a0", 110)  # a pending sample of the old episode
+    assert asm.pending == 1
+    # a0 has reset: its observations restart at step 0
+    feed(asm, "a0", "a1", 0)
+    assert (asm.resets, asm.episode, asm.discarded_by_reset, events) == (1, 1, 1, [(110, 0)])
+    assert asm.pending == 1 and asm.newest_step == 0
+    # a1 has not reset yet: its step 110 belongs to the old episode
+    with pytest.raises(Rejected) as info:
+        feed(asm, "a1", "a1", 110)
+    assert info.value.reason == "stale" and "before the reset" in info.value.detail
+    assert asm.newest_step == 0
+    for p in ("a1", "a2"):
+        out = feed(asm, p, "a1", 0)
+    (sample,) = out
+    assert sample.key == ("a1", 0) and sample.episode == 1
+    done = full_step(asm, 1)
+    assert len(done) == 3 and {x.episode for x in done} == {1}
+    assert asm.resets == 1  # the other streams jumping back joined the episode, no second reset
+
+
+def test_small_step_back_within_a_stream_is_out_of_order_not_a_reset():
+    asm = SampleAssembler(TEAM, reset_jump=5)
+    full_step(asm, 20)
+    out = full_step(asm, 16)
+    assert asm.resets == 0 and len(out) == 3
+    full_step(asm, 30)
+    full_step(asm, 24)  # 6 back for every stream: a reset
+    assert asm.resets == 1 and asm.episode == 1
+
+
+def test_set_team_drops_a_policy_and_completes_waiting_samples():
+    asm = SampleAssembler(TEAM)
+    for k in TEAM:
+        feed(asm, "a0", k, 3)
+        feed(asm, "a1", k, 3)
+    assert asm.pending == 3
+    done = asm.set_team(("a0", "a1"), observable=TEAM)
+    assert sorted(x.key for x in done) == [(k, 3) for k in TEAM]
+    assert all(x.agent_ids == ("a0", "a1") and x.mean.shape == (2, 2) for x in done)
+    with pytest.raises(Rejected) as info:
+        feed(asm, "a2", "a0", 4)
+    assert info.value.reason == "unknown_policy"
+    feed(asm, "a0", "a2", 4)  # a2 is still observable: its observation is evaluated by the others
+    assert len(feed(asm, "a1", "a2", 4)) == 1
+    # a2 back: samples need it again
+    asm.set_team(TEAM)
+    feed(asm, "a0", "a0", 5)
+    feed(asm, "a1", "a0", 5)
+    assert asm.pending == 1
+    assert len(feed(asm, "a2", "a0", 5)) == 1
+
+
+def test_constructor_validation():
+    with pytest.raises(ValueError, match="max_pending_steps"):
+        SampleAssembler(TEAM, max_pending_steps=0)
+    with pytest.raises(ValueError, match="action_dim"):
+        SampleAssembler(TEAM, action_dim=0)
+    asm = SampleAssembler()
+    with pytest.raises(Rejected) as info:
+        feed(asm, "a0", "a0", 0)
+    assert info.value.reason == "unknown_policy"
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 5), steps=st.integers(1, 6))
+def test_any_arrival_order_within_the_horizon_gives_the_same_samples(seed, n, steps):
+    team = tuple(f"r{i}" for i in range(n))
+    entries = [(p, k, s) for s in range(steps) for p in team for k in team]
+    order = np.random.default_rng(seed).permutation(len(entries))
+    asm = SampleAssembler(team, max_pending_steps=50)
+    samples = {}
+    for i in order:
+        p, k, s = entries[i]
+        for x in feed(asm, p, k, s):
+            samples[x.key] = x
+    assert set(samples) == {(k, s) for s in range(steps) for k in team}
+    for (k, s), x in samples.items():
+        expected = np.stack([dist(p, k, s)[0] for p in team])
+        np.testing.assert_array_equal(x.mean, expected)
+    assert asm.rejections == {} and asm.expired == 0 and asm.pending == 0
