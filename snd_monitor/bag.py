@@ -208,6 +208,7 @@ class BagReader:
         self.storage = ""
         self._store = None
         self._open()
+        self._build_typestore()
 
     # -- opening -----------------------------------------------------------------------------------------------
 
@@ -505,13 +506,23 @@ class BagReader:
             if collect_only:
                 return
             count = 0
+            last_id = -1
             try:
-                for tid, t_ns, data in db.execute("SELECT topic_id, timestamp, data FROM messages ORDER BY id"):
+                for last_id, tid, t_ns, data in db.execute(
+                        "SELECT id, topic_id, timestamp, data FROM messages ORDER BY id"):
                     count += 1
                     if tid in names:
                         yield names[tid], t_ns, data
+                return
             except sqlite3.Error as err:
-                self.problems.append(f"{file}: unreadable after {count} rows ({err}); the rest is lost")
+                reason = str(err)
+            # the b-tree is cut (e.g. interior pages written late sit past the end): read the leaf pages
+            rows = sorted(_sqlite_message_rows(source, page_size))
+            rows = [r for r in rows if r[0] > last_id and r[1] in names]
+            for _rowid, tid, t_ns, data in rows:
+                yield names[tid], t_ns, data
+            self.problems.append(f"{file}: sqlite b-tree unreadable after {count} rows ({reason}); "
+                                 f"{len(rows)} more rows recovered from intact leaf pages, the rest is lost")
         finally:
             db.close()
             if tmp is not None:
@@ -529,6 +540,66 @@ class BagReader:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _varint(buf: bytes, pos: int) -> tuple[int, int]:
+    """sqlite varint (big-endian 7-bit groups, 9th byte full) at ``pos`` -> (value, next pos)."""
+    value = 0
+    for i in range(9):
+        b = buf[pos + i]
+        if i == 8:
+            return (value << 8) | b, pos + 9
+        value = (value << 7) | (b & 0x7F)
+        if b < 0x80:
+            return value, pos + i + 1
+    raise IndexError("varint")  # pragma: no cover
+
+
+def _sqlite_message_rows(path: Path, page_size: int) -> Iterator[tuple[int, int, int, bytes]]:
+    """(rowid, topic_id, timestamp, data) of every rosbag2 ``messages`` row found on an intact table-leaf page.
+
+    Recognises the rows by their record shape (4 columns: NULL rowid alias, int topic_id, int timestamp, blob
+    data; sqlite file format §2.1 record format). Rows whose payload spills to overflow pages are skipped.
+    """
+    data = path.read_bytes()
+    if len(data) < 100:
+        return
+    usable = page_size - data[20]
+    max_local = usable - 35
+    int_sizes = {1: 1, 2: 2, 3: 3, 4: 4, 5: 6, 6: 8}
+    for page in range(len(data) // page_size):
+        off = page * page_size
+        hdr = off + (100 if page == 0 else 0)
+        if data[hdr] != 0x0D:
+            continue
+        try:
+            ncells = int.from_bytes(data[hdr + 3:hdr + 5], "big")
+            for i in range(ncells):
+                cell = off + int.from_bytes(data[hdr + 8 + 2 * i:hdr + 10 + 2 * i], "big")
+                plen, p = _varint(data, cell)
+                rowid, p = _varint(data, p)
+                if plen > max_local or p + plen > off + page_size:
+                    continue
+                hlen, q = _varint(data, p)
+                types = []
+                while q < p + hlen:
+                    t, q = _varint(data, q)
+                    types.append(t)
+                if len(types) != 4 or types[0] != 0 or types[1] not in int_sizes or types[2] not in int_sizes \
+                        or types[3] < 12 or types[3] % 2:
+                    continue
+                v = p + hlen
+                values = []
+                for t in types[1:3]:
+                    n = int_sizes[t]
+                    values.append(int.from_bytes(data[v:v + n], "big", signed=True))
+                    v += n
+                blob_len = (types[3] - 12) // 2
+                if v + blob_len > p + plen:
+                    continue
+                yield rowid, values[0], values[1], data[v:v + blob_len]
+        except IndexError:
+            continue
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -1,0 +1,314 @@
+"""Benchmark of the live monitor: sustained rate vs a bare rclpy subscriber, and report latency.
+
+For teams of 4, 8 and 16 robots this process publishes PolicyEvaluation messages (one per robot and step, each
+with the robot's policy on every teammate's observation, i.e. n entries) at increasing step rates, first to a
+bare rclpy subscriber process (counts messages), then to the installed ``monitor`` executable (window 100,
+publish_every 1). A rate is *sustained* when the bare subscriber receives every message, resp. when the monitor
+completes every sample with none expired (read from /diagnostics). Ratio = highest sustained monitor rate /
+highest sustained bare rate (target >= 0.8). Latency = time from publishing the last evaluation of a step to
+receiving the first /snd report whose last_step covers it, at 50 Hz (target p99 < 10 ms for 8 robots).
+
+Run: ``. scripts/env.sh && python bench/bench_monitor.py`` (about 2-3 minutes; prints a final summary line).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import sys
+import threading
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+TEAMS = (4, 8, 16)
+RATES = (50, 100, 200, 400, 800, 1600)  # steps/s; messages/s = n * rate
+LEVEL_S = 2.0
+DRAIN_S = 1.0
+ACTION_DIM = 2
+
+
+def bare_subscriber(n: int) -> int:
+    """Child process: n plain subscriptions (same QoS as the monitor), prints the running count every 0.1 s."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from snd_msgs.msg import PolicyEvaluation
+
+    from snd_monitor.ros_util import stream_qos
+
+    rclpy.init()
+    node = rclpy.create_node("bench_bare_subscriber")
+    count = [0]
+
+    def cb(_msg):
+        count[0] += 1
+
+    for i in range(n):
+        node.create_subscription(PolicyEvaluation, f"/bench_a{i}/policy_evaluation", cb, stream_qos())
+    node.create_timer(0.1, lambda: print(f"count {count[0]}", flush=True))
+    exe = SingleThreadedExecutor()
+    exe.add_node(node)
+    try:
+        exe.spin()
+    except (KeyboardInterrupt, Exception):
+        pass
+    finally:
+        rclpy.try_shutdown()
+    return 0
+
+
+class LineReader:
+    """Keeps the last stdout line of a child process (thread)."""
+
+    def __init__(self, proc):
+        self.last = ""
+        self._t = threading.Thread(target=self._run, args=(proc,), daemon=True)
+        self._t.start()
+
+    def _run(self, proc):
+        for line in proc.stdout:
+            self.last = line.strip()
+
+
+class Bench:
+    def __init__(self):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.executors import SingleThreadedExecutor
+        from snd_msgs.msg import ActionDistribution, PolicyEvaluation, SystemDiversity
+
+        from snd_monitor.ros_util import float32_array, stream_qos
+
+        rclpy.init()
+        self.node = rclpy.create_node("bench_monitor_driver")
+        self.listen = rclpy.create_node("bench_monitor_listener")
+        self._types = (ActionDistribution, PolicyEvaluation)
+        self._f32 = float32_array
+        self.qos = stream_qos()
+        self.reports: list[tuple[float, int]] = []  # (receive time, last_step)
+        self.diag: dict[str, str] = {}
+        self.listen.create_subscription(SystemDiversity, "/snd", self._on_snd, stream_qos(100))
+        self.listen.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+        self.exe = SingleThreadedExecutor()
+        self.exe.add_node(self.listen)
+        self._spin = threading.Thread(target=self._spin_forever, daemon=True)
+        self._spin.start()
+        self.pubs: list = []
+        self.step = 0
+
+    def _spin_forever(self):
+        try:
+            self.exe.spin()
+        except Exception:  # noqa: BLE001 - shutdown
+            pass
+
+    def _on_snd(self, msg):
+        self.reports.append((time.perf_counter(), int(msg.last_step)))
+
+    def _on_diag(self, msg):
+        for status in msg.status:
+            if status.name == "snd_monitor: window":
+                self.diag = {kv.key: kv.value for kv in status.values}
+
+    def make_team(self, n: int):
+        for p in self.pubs:
+            self.node.destroy_publisher(p)
+        ActionDistribution, PolicyEvaluation = self._types
+        self.pubs = [self.node.create_publisher(PolicyEvaluation, f"/bench_a{i}/policy_evaluation", self.qos)
+                     for i in range(n)]
+        rng = np.random.default_rng(n)
+        self.msgs = []
+        for i in range(n):
+            msg = PolicyEvaluation()
+            msg.agent_id = f"bench_a{i}"
+            entries = []
+            for k in range(n):
+                d = ActionDistribution()
+                d.observed_agent_id = f"bench_a{k}"
+                d.mean = self._f32(rng.normal(size=ACTION_DIM) + i)
+                d.std = self._f32(rng.uniform(0.1, 1.0, size=ACTION_DIM))
+                entries.append(d)
+            msg.distributions = entries
+            self.msgs.append(msg)
+
+    def wait_subscribers(self, count: int, timeout: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if all(p.get_subscription_count() >= count for p in self.pubs):
+                return
+            time.sleep(0.05)
+        raise RuntimeError(f"subscribers did not appear within {timeout} s")
+
+    def run_level(self, rate: float, seconds: float) -> dict:
+        """Publish steps at ``rate`` for ``seconds``; returns sent counts, achieved rate, last-publish times."""
+        steps = int(rate * seconds)
+        period = 1.0 / rate
+        t_last = {}
+        start = time.perf_counter()
+        first = self.step
+        for j in range(steps):
+            target = start + j * period
+            now = time.perf_counter()
+            if target > now:
+                time.sleep(target - now)
+            s = self.step
+            for msg, pub in zip(self.msgs, self.pubs, strict=True):
+                msg.header.stamp.sec = s
+                for d in msg.distributions:
+                    d.observation_step = s
+                pub.publish(msg)
+            t_last[s] = time.perf_counter()
+            self.step += 1
+        elapsed = time.perf_counter() - start
+        return {"steps": steps, "messages": steps * len(self.pubs), "achieved": steps / elapsed,
+                "t_last": t_last, "first_step": first, "last_step": self.step - 1}
+
+    def latencies(self, t_last: dict) -> np.ndarray:
+        reports = list(self.reports)
+        out = []
+        idx = 0
+        for s in sorted(t_last):
+            while idx < len(reports) and reports[idx][1] < s:
+                idx += 1
+            if idx < len(reports) and reports[idx][0] >= t_last[s]:
+                out.append(reports[idx][0] - t_last[s])
+            elif idx < len(reports):
+                # report received before our timestamp was taken (sub-microsecond race): count as 0
+                out.append(0.0)
+        return np.asarray(out)
+
+    def close(self):
+        self.exe.shutdown()
+        import rclpy
+
+        rclpy.try_shutdown()
+
+
+def installed_monitor() -> str:
+    from ament_index_python.packages import get_package_prefix
+
+    return str(Path(get_package_prefix("snd_monitor")) / "lib" / "snd_monitor" / "monitor")
+
+
+def stop(proc) -> None:
+    if proc.poll() is None:
+        proc.send_signal(2)
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def bench_team(bench: Bench, n: int, log) -> dict:
+    bench.make_team(n)
+    result = {"n": n, "bare": [], "monitor": [], "latency": None}
+    # --- bare subscriber
+    bare = subprocess.Popen([sys.executable, __file__, "--bare", str(n)], stdout=subprocess.PIPE, text=True)
+    reader = LineReader(bare)
+    try:
+        bench.wait_subscribers(1)
+        time.sleep(0.5)
+        for rate in RATES:
+            before = int(reader.last.split()[1]) if reader.last else 0
+            lvl = bench.run_level(rate, LEVEL_S)
+            time.sleep(DRAIN_S)
+            got = int(reader.last.split()[1]) - before
+            ok = got == lvl["messages"]
+            result["bare"].append((rate, lvl["achieved"], ok, got, lvl["messages"]))
+            log(f"  n={n:2d} bare     {rate:5d} steps/s (achieved {lvl['achieved']:7.1f}, "
+                f"{n * lvl['achieved']:8.0f} msg/s): received {got}/{lvl['messages']} {'OK' if ok else 'LOSS'}")
+            if not ok or lvl["achieved"] < 0.9 * rate:
+                break
+    finally:
+        stop(bare)
+    time.sleep(0.5)
+    # --- monitor
+    agents = "[" + ",".join(f"bench_a{i}" for i in range(n)) + "]"
+    mon = subprocess.Popen([installed_monitor(), "--ros-args", "-p", f"agents:={agents}", "-p", "window:=100",
+                            "-p", "agent_timeout:=60.0", "-p", "diagnostics_period:=0.2", "-p",
+                            "publish_every:=1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        bench.wait_subscribers(1)
+        bench.diag = {}
+        deadline = time.monotonic() + 20
+        while not bench.diag and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        for rate in RATES:
+            before = dict(bench.diag)
+            bench.reports.clear()
+            lvl = bench.run_level(rate, LEVEL_S)
+            time.sleep(DRAIN_S + 0.3)
+            after = dict(bench.diag)
+            completed = int(after["complete_samples"]) - int(before.get("complete_samples", 0))
+            expired = int(after["expired_samples"]) - int(before.get("expired_samples", 0))
+            expected = n * lvl["steps"]
+            ok = completed == expected and expired == 0
+            lat = bench.latencies(lvl["t_last"])
+            result["monitor"].append((rate, lvl["achieved"], ok, completed, expected, expired))
+            if rate == 50:
+                result["latency"] = lat
+            p50 = np.percentile(lat, 50) * 1e3 if lat.size else float("nan")
+            p99 = np.percentile(lat, 99) * 1e3 if lat.size else float("nan")
+            log(f"  n={n:2d} monitor  {rate:5d} steps/s (achieved {lvl['achieved']:7.1f}): samples "
+                f"{completed}/{expected}, expired {expired} {'OK' if ok else 'FAIL'}; latency p50 {p50:.2f} ms "
+                f"p99 {p99:.2f} ms ({lat.size} steps, {len(bench.reports)} reports)")
+            if not ok or lvl["achieved"] < 0.9 * rate:
+                break
+    finally:
+        stop(mon)
+    return result
+
+
+def best(rows) -> float:
+    """Highest achieved rate among the sustained levels (0 if none)."""
+    return max((r[1] for r in rows if r[2]), default=0.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--bare"]:
+        return bare_subscriber(int(argv[1]))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if "ROS_DOMAIN_ID" not in os.environ:
+        os.environ["ROS_DOMAIN_ID"] = str(150 + os.getpid() % 60)
+    t0 = time.monotonic()
+    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")),
+               platform.processor())
+    print(f"bench_monitor: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {cpu}, "
+          f"{os.cpu_count()} cores, Python {platform.python_version()}, ROS_DOMAIN_ID {os.environ['ROS_DOMAIN_ID']}",
+          flush=True)
+    bench = Bench()
+    results = []
+    try:
+        for n in TEAMS:
+            results.append(bench_team(bench, n, lambda s: print(s, flush=True)))
+    finally:
+        bench.close()
+    parts = []
+    for r in results:
+        b, m = best(r["bare"]), best(r["monitor"])
+        ratio = m / b if b else float("nan")
+        lat = r["latency"]
+        p50 = np.percentile(lat, 50) * 1e3 if lat is not None and lat.size else float("nan")
+        p99 = np.percentile(lat, 99) * 1e3 if lat is not None and lat.size else float("nan")
+        capped = " (publisher-bound)" if r["bare"] and r["bare"][-1][2] and r["monitor"] and r["monitor"][-1][2] \
+            else ""
+        print(f"n={r['n']:2d}: max sustained steps/s monitor {m:.0f} vs bare {b:.0f} -> ratio {ratio:.2f}{capped}; "
+              f"latency at 50 Hz p50 {p50:.2f} ms p99 {p99:.2f} ms")
+        parts.append(f"n{r['n']} ratio {ratio:.2f} p99@50Hz {p99:.1f}ms")
+    r8 = next(r for r in results if r["n"] == 8)
+    p99_8 = np.percentile(r8["latency"], 99) * 1e3 if r8["latency"] is not None and r8["latency"].size else 1e9
+    ratios_ok = all((best(r["monitor"]) / best(r["bare"]) if best(r["bare"]) else 0) >= 0.8 for r in results)
+    print(f"SUMMARY bench_monitor: {'; '.join(parts)}; targets ratio>=0.8 {'met' if ratios_ok else 'NOT met'}, "
+          f"p99(8 robots, 50 Hz)<10ms {'met' if p99_8 < 10 else 'NOT met'}; {time.monotonic() - t0:.0f} s",
+          flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
