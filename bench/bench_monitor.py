@@ -181,9 +181,12 @@ class Bench:
         return np.asarray(out)
 
     def close(self):
-        self.exe.shutdown()
         import rclpy
 
+        self.exe.shutdown(timeout_sec=2.0)
+        self._spin.join(2.0)
+        self.listen.destroy_node()
+        self.node.destroy_node()
         rclpy.try_shutdown()
 
 

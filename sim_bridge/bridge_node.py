@@ -160,6 +160,8 @@ class SimBridgeNode:
             p("max_total_steps", 0, d(description="stop stepping after this many steps (0 = never)")).value
         )
         self.frame_id = p("frame_id", "world", d(description="frame of the markers")).value
+        self.min_observers = int(p("min_observation_subscribers", 1, d(
+            description="lockstep: matched subscribers each observation topic needs before step 0")).value)
         wind0 = p(
             "wind",
             -1.0,
@@ -205,10 +207,10 @@ class SimBridgeNode:
         self.obs_pubs = {
             a: node.create_publisher(Observation, f"/{a}/observation", reliable) for a in self.agent_ids
         }
-        for i, a in enumerate(self.agent_ids):
-            node.create_subscription(
-                Action, f"/{a}/action", lambda msg, i=i: self._on_action(i, msg), reliable
-            )
+        self.action_subs = [
+            node.create_subscription(Action, f"/{a}/action", lambda msg, i=i: self._on_action(i, msg), reliable)
+            for i, a in enumerate(self.agent_ids)
+        ]
         self.reward_pub = node.create_publisher(Float64MultiArray, "/sim/reward", reliable)
         self.episode_pub = node.create_publisher(UInt32, "/sim/episode", latched)
         self.disturbance_pub = node.create_publisher(Float64, "/sim/disturbance", latched)
@@ -230,7 +232,11 @@ class SimBridgeNode:
             f"{self.scenario_name}: {n} agents, obs_dim {self.scenario.obs_dim}, act_dim {self.act_dim}, "
             f"mode {self.mode}, rate {self.rate} Hz"
         )
-        self._publish_observations()
+        # Lockstep waits until every robot is on the graph (a subscriber on its observation topic and a publisher
+        # on its action topic) before publishing step 0, so no step is lost to discovery. Realtime starts at once.
+        self.started = self.mode == "realtime"
+        if self.started:
+            self._publish_observations()
 
     # ------------------------------------------------------------------------------------------ callbacks
     def _on_action(self, index: int, msg) -> None:
@@ -258,10 +264,24 @@ class SimBridgeNode:
         self.actions[index] = data
         self.pending.discard(agent)
 
+    def _team_present(self) -> bool:
+        """Every observation publisher has >= min_observation_subscribers matched readers and every action
+        subscription a matched writer (matched endpoints, not just graph entries: no message lost to discovery)."""
+        return all(self.obs_pubs[a].get_subscription_count() >= self.min_observers for a in self.agent_ids) and all(
+            sub.get_publisher_count() > 0 for sub in self.action_subs)
+
     def _on_timer(self) -> None:
         if self.max_total_steps and self.step >= self.max_total_steps:
             return
         now = time.monotonic()
+        if not self.started:
+            if not self._team_present():
+                self.node.get_logger().info("lockstep: waiting for every agent's observation subscriber and action "
+                                            "publisher", throttle_duration_sec=5.0)
+                return
+            self.started = True
+            self._publish_observations()
+            return
         if self.mode == "realtime":
             self._advance()
             return

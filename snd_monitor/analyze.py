@@ -344,9 +344,10 @@ def read_bag(path: str | Path, config: Config, label: str | None = None, progres
         }
         result.raw_time_step = time_step
     if not result.samples:
-        result.error = (f"{path}: no complete sample (every policy of the team {result.counts['team']} on one "
-                        f"observation) could be assembled; rejected: {result.counts['rejected'] or 'none'}, "
-                        f"incomplete: {result.counts['incomplete_expired'] + result.counts['incomplete_pending_at_end']}")
+        c = result.counts
+        result.error = (f"{path}: no complete sample (every policy of the team {c['team']} on one "
+                        f"observation) could be assembled; rejected: {c['rejected'] or 'none'}, "
+                        f"incomplete: {c['incomplete_expired'] + c['incomplete_pending_at_end']}")
     return result
 
 

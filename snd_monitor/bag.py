@@ -27,7 +27,7 @@ import sqlite3
 import struct
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache, lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -75,7 +75,7 @@ def package_msg_dir(package: str) -> Path | None:
     return None
 
 
-@lru_cache(maxsize=None)
+@cache
 def shipped_msg_definitions(package: str = SND_PACKAGE) -> dict[str, str]:
     """{'pkg/msg/Name': .msg text} of every message a package ships (empty when the package is not found)."""
     directory = package_msg_dir(package)
@@ -508,9 +508,10 @@ class BagReader:
             count = 0
             last_id = -1
             try:
-                for last_id, tid, t_ns, data in db.execute(
+                for row_id, tid, t_ns, data in db.execute(
                         "SELECT id, topic_id, timestamp, data FROM messages ORDER BY id"):
                     count += 1
+                    last_id = row_id
                     if tid in names:
                         yield names[tid], t_ns, data
                 return
@@ -566,7 +567,7 @@ def _sqlite_message_rows(path: Path, page_size: int) -> Iterator[tuple[int, int,
         return
     usable = page_size - data[20]
     max_local = usable - 35
-    int_sizes = {1: 1, 2: 2, 3: 3, 4: 4, 5: 6, 6: 8}
+    int_sizes = {1: 1, 2: 2, 3: 3, 4: 4, 5: 6, 6: 8, 8: 0, 9: 0}
     for page in range(len(data) // page_size):
         off = page * page_size
         hdr = off + (100 if page == 0 else 0)
@@ -591,6 +592,9 @@ def _sqlite_message_rows(path: Path, page_size: int) -> Iterator[tuple[int, int,
                 v = p + hlen
                 values = []
                 for t in types[1:3]:
+                    if t in (8, 9):  # the integer constants 0 and 1 take no bytes
+                        values.append(t - 8)
+                        continue
                     n = int_sizes[t]
                     values.append(int.from_bytes(data[v:v + n], "big", signed=True))
                     v += n

@@ -222,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
                                "-p", "action_mode:=mean", "-p", f"seed:={args.seed}"])
         time.sleep(3.0)  # let policy nodes and the monitor come up and discover before the first step
         bridge_args = [package_executable("sim_bridge"), "--ros-args", "-p", f"scenario:={args.scenario}",
-                       "-p", f"scenario_args:={kwargs_yaml}", "-p", f"seed:={args.seed}", "-p", "mode:=lockstep",
+                       "-p", f'scenario_args:="{kwargs_yaml}"', "-p", f"seed:={args.seed}", "-p", "mode:=lockstep",
                        "-p", f"rate:={args.rate}", "-p", f"max_total_steps:={total_steps}"]
         if schedule:
             bridge_args += ["-p", f"disturbance_schedule:={schedule}"]

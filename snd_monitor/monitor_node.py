@@ -26,7 +26,14 @@ from functools import partial
 import numpy as np
 
 from snd_monitor.policy_node import AGENT_ID_RE, validate_agent_ids
-from snd_monitor.ros_util import REPORT_DEPTH, declare_typed_parameters, latched_qos, run_node, stream_qos
+from snd_monitor.ros_util import (
+    REPORT_DEPTH,
+    declare_typed_parameters,
+    decode_policy_evaluation,
+    latched_qos,
+    run_node,
+    stream_qos,
+)
 
 EVALUATION_TYPE = "snd_msgs/msg/PolicyEvaluation"
 #: Without a step-triggered report for this long while new samples arrived, publish anyway (s).
@@ -70,6 +77,7 @@ def _make_node_class():
                 ("hse_clustering", "single", "string", f"HSE rule: {', '.join(diversity.HSE_CLUSTERINGS)}"),
                 ("publish_every", 1, "int", "publish after this many more complete steps"),
                 ("publish_rate", 0.0, "double", "Hz; > 0 publishes on a timer instead of every k steps"),
+                ("max_report_rate", 200.0, "double", "Hz; step-triggered reports at most this often (0 = no cap)"),
                 ("agent_timeout", 2.0, "double", "s without an evaluation before an agent leaves the team"),
                 ("max_pending_steps", 50, "int", "steps an incomplete sample may wait before it expires"),
                 ("reset_jump", 5, "int", "a stream stepping back by more than this is a reset"),
@@ -94,8 +102,9 @@ def _make_node_class():
             for name in ("agent_timeout", "discovery_period", "diagnostics_period"):
                 if not (p[name] > 0 and math.isfinite(p[name])):
                     raise ValueError(f"parameter {name!r} must be > 0 s, got {p[name]}")
-            if not (p["publish_rate"] >= 0 and math.isfinite(p["publish_rate"])):
-                raise ValueError(f"parameter 'publish_rate' must be >= 0 Hz, got {p['publish_rate']}")
+            for name in ("publish_rate", "max_report_rate"):
+                if not (p[name] >= 0 and math.isfinite(p[name])):
+                    raise ValueError(f"parameter {name!r} must be >= 0 Hz, got {p[name]}")
             if p["executor"] not in ("single", "events"):
                 raise ValueError(f"parameter 'executor' must be 'single' or 'events', got {p['executor']!r}")
             self.executor_kind = p["executor"]
@@ -105,6 +114,8 @@ def _make_node_class():
             self.publish_every = int(p["publish_every"])
             self.publish_rate = float(p["publish_rate"])
             self.agent_timeout = float(p["agent_timeout"])
+            self.min_report_interval = 1.0 / p["max_report_rate"] if p["max_report_rate"] > 0 else 0.0
+            self._deferred = False  # a step-triggered report waits for min_report_interval
 
             self.asm = SampleAssembler(max_pending_steps=int(p["max_pending_steps"]),
                                        action_dim=int(p["action_dim"]) or None,
@@ -164,8 +175,9 @@ def _make_node_class():
         def _add_agent(self, agent: str) -> None:
             from snd_msgs.msg import PolicyEvaluation
 
+            # raw=True: the callback gets the CDR bytes, decoded in one pass by ros_util.decode_policy_evaluation
             sub = self.create_subscription(PolicyEvaluation, f"/{agent}/policy_evaluation",
-                                           partial(self._on_evaluation, agent), stream_qos())
+                                           partial(self._on_evaluation, agent), stream_qos(), raw=True)
             self.agents[agent] = AgentState(sub, time.monotonic())
             self._apply_team()
 
@@ -196,8 +208,8 @@ def _make_node_class():
             if changed:
                 self._apply_team()
                 self._request_report()
-            elif (self._dirty and not self._publish_requested
-                  and now - self._last_publish_time > FALLBACK_PUBLISH_S and len(self.window)):
+            elif (self._dirty and not self._publish_requested and len(self.window)
+                  and (self._deferred or now - self._last_publish_time > FALLBACK_PUBLISH_S)):
                 self._request_report()
 
         def _on_reset(self, previous_step: int, new_step: int) -> None:
@@ -215,7 +227,7 @@ def _make_node_class():
             self.get_logger().warning(f"rejected evaluation from {agent} ({reason}): {detail}",
                                       throttle_duration_sec=2.0)
 
-        def _on_evaluation(self, agent: str, msg) -> None:
+        def _on_evaluation(self, agent: str, raw: bytes) -> None:
             st = self.agents[agent]
             now = time.monotonic()
             st.last_seen = now
@@ -225,30 +237,48 @@ def _make_node_class():
                 st.silent_since = None
                 self.get_logger().info(f"agent {agent} is back: it rejoins the team")
                 self._apply_team()
-            if msg.agent_id != agent:
+            try:
+                batch = decode_policy_evaluation(raw)
+            except ValueError as err:
+                self.node_rejections["malformed"] += 1
+                self._reject(agent, "malformed", f"undecodable PolicyEvaluation on /{agent}/policy_evaluation: "
+                                                 f"{err}")
+                return
+            if batch.agent_id != agent:
                 self.node_rejections["malformed"] += 1
                 self._reject(agent, "malformed", f"message on /{agent}/policy_evaluation says agent_id "
-                                                 f"{msg.agent_id!r}")
+                                                 f"{batch.agent_id!r}")
                 return
-            rejected = self._types[-1]
             asm = self.asm
-            completed = False
-            for d in msg.distributions:
-                st.entries += 1
-                try:
-                    samples = asm.add(agent, d.observed_agent_id, d.observation_step,
-                                      np.frombuffer(d.mean, dtype=np.float32),
-                                      np.frombuffer(d.std, dtype=np.float32))
-                except rejected as err:
-                    self._reject(agent, err.reason, err.detail)
-                    continue
-                self._observed_seen[d.observed_agent_id] = now
-                if st.last_step is None or d.observation_step > st.last_step or asm.episode != self._episode:
-                    st.last_step = d.observation_step
-                for sample in samples:
-                    completed |= self._add_sample(sample)
+            st.entries += len(batch.steps)
+            if batch.mean is not None:
+                samples, rejected = asm.add_many(agent, batch.observed, batch.steps, batch.mean, batch.std)
+            else:  # ragged entries: one by one, so each bad one gets its own reason
+                samples, rejected = [], []
+                for observed, step, (mean, std) in zip(batch.observed, batch.steps, batch.ragged, strict=True):
+                    try:
+                        samples += asm.add(agent, observed, step, mean, std)
+                    except self._types[-1] as err:
+                        rejected.append(err)
+            for err in rejected:
+                self._reject(agent, err.reason, err.detail)
+            seen = self._observed_seen
+            for observed in set(batch.observed):
+                if observed in asm.observable:
+                    seen[observed] = now
+            if batch.steps:
+                newest = max(batch.steps)
+                if st.last_step is None or newest > st.last_step or asm.episode != self._episode:
+                    st.last_step = newest
+            completed = self._deferred
+            for sample in samples:
+                completed |= self._add_sample(sample)
             if completed:
-                self._request_report()
+                if now - self._last_publish_time >= self.min_report_interval:
+                    self._deferred = False
+                    self._request_report()
+                else:  # reports are capped at max_report_rate: the next message (or the fallback timer) sends it
+                    self._deferred = True
 
         def _add_sample(self, sample) -> bool:
             """Put a complete sample into the window; True when it completes a step that is due a report."""
@@ -290,6 +320,7 @@ def _make_node_class():
         def _publish_report(self) -> None:
             (_, SystemDiversity, Float64, Float64MultiArray, MultiArrayDimension, *_rest) = self._types
             self._publish_requested = False
+            self._deferred = False
             w = self.window
             if not len(w) or not w.agent_ids:
                 return

@@ -24,7 +24,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from snd_monitor.bag import STORAGE_CHOICES, BagWriter, qos_profile
+from snd_monitor.bag import STORAGE_CHOICES, BagWriter
 
 INTERNAL_TOPICS = ("/rosout", "/parameter_events")
 

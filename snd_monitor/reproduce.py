@@ -83,7 +83,8 @@ def run_table(kind: str, ns: list[int], seeds: int, episodes: int, steps: int,
         kw = {"n_agents": n, "max_steps": steps}
         kw.update({"agents_with_same_goal": 1} if kind == "invariance" else {"goal_groups": 2})
         policies = reference_policies("navigation", "heterogeneous", **kw)
-        vals = np.array([measure_team(policies, kw, seed, episodes, hse_clustering=hse_clustering)[1:] for seed in range(seeds)])
+        vals = np.array([measure_team(policies, kw, seed, episodes, hse_clustering=hse_clustering)[1:]
+                         for seed in range(seeds)])
         out[n] = (vals[:, 0].mean(), vals[:, 0].std(), vals[:, 1].mean(), vals[:, 1].std())
     return out
 

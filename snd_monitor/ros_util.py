@@ -6,6 +6,7 @@ Everything here imports rclpy lazily or is rclpy-specific; the metric core never
 from __future__ import annotations
 
 import array
+import struct
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -142,3 +143,109 @@ def declare_typed_parameters(node: Any, specs: list[tuple[str, Any, str, str]]) 
             value = list(value)
         values[name] = value
     return values
+
+
+# ----------------------------------------------------------------------------------------------------------
+# fast decoding of snd_msgs/PolicyEvaluation from a raw (CDR) subscription
+# ----------------------------------------------------------------------------------------------------------
+
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+
+
+class PolicyEvaluationBatch:
+    """A decoded PolicyEvaluation: ``agent_id``, per entry ``observed`` (str) and ``steps`` (int), and either
+    ``mean``/``std`` float32 [m, A] (every entry has A values in both) or, for ragged input, ``ragged`` =
+    list of per-entry (mean float32[n], std float32[k])."""
+
+    __slots__ = ("agent_id", "observed", "steps", "mean", "std", "ragged")
+
+    def __init__(self, agent_id, observed, steps, mean=None, std=None, ragged=None):
+        self.agent_id = agent_id
+        self.observed = observed
+        self.steps = steps
+        self.mean = mean
+        self.std = std
+        self.ragged = ragged
+
+
+def decode_policy_evaluation(raw: bytes) -> PolicyEvaluationBatch:
+    """Decode the serialized (little-endian XCDR1, as rmw_fastrtps sends it) snd_msgs/PolicyEvaluation.
+
+    One struct pass over the entries and a single numpy gather for all means and stds, instead of rclpy
+    building one Python message object per ActionDistribution. Layout (alignment relative to the byte after
+    the 4-byte encapsulation header): Header{int32 sec, uint32 nanosec, string frame_id}, string agent_id,
+    uint32 count, per entry: string observed_agent_id, align 8, uint64 observation_step, uint32 n + n float32,
+    uint32 k + k float32. Strings: uint32 length incl. NUL + bytes. Raises ValueError on a truncated,
+    big-endian or inconsistent payload. Tested against rclpy's deserialize_message.
+    """
+    buf = bytes(raw)
+    size = len(buf)
+    if size < 20 or buf[0] != 0 or buf[1] != 1:
+        raise ValueError("not a little-endian CDR payload")
+    base = 4
+    u32 = _U32.unpack_from
+    try:
+        n = u32(buf, base + 8)[0]  # after sec, nanosec: frame_id length
+        pos = 12 + n
+        pos += -pos & 3
+        n = u32(buf, base + pos)[0]
+        start = base + pos + 4
+        if n == 0 or start + n > size:
+            raise ValueError("agent_id out of bounds")
+        agent_id = buf[start:start + n - 1].decode()
+        pos += 4 + n
+        pos += -pos & 3
+        count = u32(buf, base + pos)[0]
+        pos += 4
+        if count > (size - base - pos) // 20:
+            raise ValueError(f"entry count {count} exceeds the payload")
+        observed: list[str] = []
+        steps: list[int] = []
+        mean_off: list[int] = []
+        std_off: list[int] = []
+        dims: set[tuple[int, int]] = set()
+        u64 = _U64.unpack_from
+        for _ in range(count):
+            pos += -pos & 3
+            n = u32(buf, base + pos)[0]
+            start = base + pos + 4
+            if n == 0 or start + n > size:
+                raise ValueError("observed_agent_id out of bounds")
+            observed.append(buf[start:start + n - 1].decode())
+            pos += 4 + n
+            pos += -pos & 7
+            steps.append(u64(buf, base + pos)[0])
+            pos += 8
+            na = u32(buf, base + pos)[0]
+            pos += 4
+            mean_off.append(base + pos)
+            pos += 4 * na
+            if base + pos + 4 > size:
+                raise ValueError("mean out of bounds")
+            nb = u32(buf, base + pos)[0]
+            pos += 4
+            std_off.append(base + pos)
+            pos += 4 * nb
+            if base + pos > size:
+                raise ValueError("std out of bounds")
+            dims.add((na, nb))
+    except struct.error as err:
+        raise ValueError(f"truncated payload ({err})") from None
+    except UnicodeDecodeError as err:
+        raise ValueError(f"string is not UTF-8 ({err})") from None
+    if len(dims) == 1:
+        na, nb = next(iter(dims))
+        if na == nb and na > 0:
+            view = np.frombuffer(buf, dtype="<f4", count=size // 4)
+            cols = np.arange(na)
+            mean = view[np.asarray(mean_off, dtype=np.intp)[:, None] // 4 + cols]
+            std = view[np.asarray(std_off, dtype=np.intp)[:, None] // 4 + cols]
+            return PolicyEvaluationBatch(agent_id, observed, steps, mean, std)
+    ragged = [(np.frombuffer(buf, "<f4", (so - mo - 4) // 4, mo), np.frombuffer(buf, "<f4", nb, so))
+              for mo, so, nb in zip(mean_off, std_off, _std_counts(buf, std_off), strict=True)]
+    return PolicyEvaluationBatch(agent_id, observed, steps, ragged=ragged)
+
+
+def _std_counts(buf: bytes, std_off: list[int]) -> list[int]:
+    return [_U32.unpack_from(buf, so - 4)[0] for so in std_off]

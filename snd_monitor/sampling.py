@@ -200,6 +200,73 @@ class SampleAssembler:
         if self.action_dim is not None and mu.size != self.action_dim:
             raise self._reject("action_dim_mismatch", f"{who}: {mu.size} action dimensions, the team has "
                                                       f"{self.action_dim}")
+        return self._place(policy_id, observed_agent_id, step, mu, sd)
+
+    def add_many(self, policy_id: str, observed_agent_ids: Sequence[str], steps: Sequence[int], mean,
+                 std) -> tuple[list[Sample], list[Rejected]]:
+        """Add one policy's distributions on m observations at once (one PolicyEvaluation message).
+
+        mean, std: [m, A] (one row per entry). Same rules and counters as :meth:`add`, applied row by row in
+        order, with the value checks vectorised. Returns (completed samples, rejections); never raises for a
+        bad row.
+        """
+        mu = np.asarray(mean, dtype=np.float64)
+        sd = np.asarray(std, dtype=np.float64)
+        m = len(observed_agent_ids)
+        if mu.ndim != 2 or sd.shape != mu.shape or mu.shape[0] != m or len(steps) != m or mu.shape[1] == 0:
+            bad = [self._reject("malformed", f"policy {policy_id!r}: {m} entries but mean {mu.shape}, std "
+                                             f"{sd.shape}, {len(steps)} steps") for _ in range(m)]
+            return [], bad
+        rejected: list[Rejected] = []
+        if policy_id not in self.team:
+            for i in range(m):
+                rejected.append(self._reject("unknown_policy", f"policy {policy_id!r} on "
+                                             f"{observed_agent_ids[i]!r} step {steps[i]}: not on the team "
+                                             f"{list(self.team)}"))
+            return [], rejected
+        if self.action_dim is not None and mu.shape[1] != self.action_dim:
+            for i in range(m):
+                rejected.append(self._reject("action_dim_mismatch", f"policy {policy_id!r} on "
+                                             f"{observed_agent_ids[i]!r} step {steps[i]}: {mu.shape[1]} action "
+                                             f"dimensions, the team has {self.action_dim}"))
+            return [], rejected
+        if math.isfinite(float(mu.sum() + sd.sum())) and not (sd < 0).any():
+            flags = None
+        else:
+            non_finite = ~(np.isfinite(mu).all(axis=1) & np.isfinite(sd).all(axis=1))
+            flags = np.where(non_finite, 1, np.where((sd < 0).any(axis=1), 2, 0))
+        out: list[Sample] = []
+        observable = self.observable
+        for i in range(m):
+            observed = observed_agent_ids[i]
+            step = steps[i]
+            if flags is not None and flags[i]:
+                reason = "non_finite" if flags[i] == 1 else "negative_std"
+                rejected.append(self._reject(reason, f"policy {policy_id!r} on {observed!r} step {step}: mean "
+                                                     f"{mu[i].tolist()} std {sd[i].tolist()}"))
+                continue
+            if observed not in observable:
+                rejected.append(self._reject("unknown_observed_agent", f"policy {policy_id!r} on {observed!r} "
+                                             f"step {step}: {observed!r} is not on the team "
+                                             f"{sorted(observable)}"))
+                continue
+            if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
+                rejected.append(self._reject("malformed", f"policy {policy_id!r} on {observed!r}: step {step!r}"
+                                                          " must be an int >= 0"))
+                continue
+            try:
+                out += self._place(policy_id, observed, int(step), mu[i], sd[i])
+            except Rejected as err:
+                rejected.append(err)
+        return out, rejected
+
+    def _place(self, policy_id: str, observed_agent_id: str, step: int, mu: np.ndarray,
+               sd: np.ndarray) -> list[Sample]:
+        """Join a value-checked entry (stream/reset, stale and duplicate rules, then store and complete)."""
+
+        def who() -> str:
+            return self._who(policy_id, observed_agent_id, step)
+
         key = (observed_agent_id, step)
         stream = (policy_id, observed_agent_id)
         reset_here = False
@@ -213,20 +280,20 @@ class SampleAssembler:
                 young = (self.newest_step is not None and self._episode_start is not None
                          and self.newest_step - self._episode_start <= self.max_pending_steps)
                 if young:
-                    raise self._reject("stale", f"{who}: continues the episode before the reset at step "
+                    raise self._reject("stale", f"{who()}: continues the episode before the reset at step "
                                                 f"{self._episode_start} (this stream has not reset yet)")
         if not reset_here:
             if self.newest_step is not None and step < self.newest_step - self.max_pending_steps:
-                raise self._reject("stale", f"{who}: more than {self.max_pending_steps} steps behind the "
+                raise self._reject("stale", f"{who()}: more than {self.max_pending_steps} steps behind the "
                                             f"newest step {self.newest_step}")
             done = self._done.get(key)
             if done is not None:
                 if policy_id in done:
-                    raise self._reject("duplicate", f"{who}: already reported (sample completed)")
-                raise self._reject("stale", f"{who}: the sample already completed without this policy")
+                    raise self._reject("duplicate", f"{who()}: already reported (sample completed)")
+                raise self._reject("stale", f"{who()}: the sample already completed without this policy")
             entry = self._pending.get(key)
             if entry is not None and policy_id in entry.rows:
-                raise self._reject("duplicate", f"{who}: already reported")
+                raise self._reject("duplicate", f"{who()}: already reported")
         # ---- accepted: mutate from here on
         if self.action_dim is None:
             self.action_dim = int(mu.size)
@@ -250,6 +317,10 @@ class SampleAssembler:
                 and self.newest_step - self._episode_start > self.max_pending_steps):
             self._forget_old_streams()
         return out
+
+    @staticmethod
+    def _who(policy_id, observed_agent_id, step) -> str:
+        return f"policy {policy_id!r} on {observed_agent_id!r} step {step!r}"
 
     def expire(self, newest_step: int | None = None) -> int:
         """Expire incomplete samples more than ``max_pending_steps`` behind ``newest_step`` (default: the

@@ -228,3 +228,35 @@ def test_any_arrival_order_within_the_horizon_gives_the_same_samples(seed, n, st
         expected = np.stack([dist(p, k, s)[0] for p in team])
         np.testing.assert_array_equal(x.mean, expected)
     assert asm.rejections == {} and asm.expired == 0 and asm.pending == 0
+
+
+def test_add_many_equals_add_entry_by_entry_and_counts_bad_rows():
+    rng = np.random.default_rng(11)
+    one = SampleAssembler(TEAM)
+    many = SampleAssembler(TEAM)
+    for step in range(4):
+        for p in TEAM:
+            observed = list(TEAM) + ["zz"]
+            steps = [step] * 4
+            mean = rng.normal(size=(4, 2))
+            std = rng.uniform(0.1, 1, size=(4, 2))
+            if step == 2 and p == "a1":
+                mean[0, 1] = np.nan
+                std[1, 0] = -1.0
+            got_one, rej_one = [], []
+            for k, s, m, d in zip(observed, steps, mean, std, strict=True):
+                try:
+                    got_one += one.add(p, k, s, m, d)
+                except Rejected as err:
+                    rej_one.append(err.reason)
+            got_many, rej_many = many.add_many(p, observed, steps, mean, std)
+            assert [r.reason for r in rej_many] == rej_one
+            assert [x.key for x in got_many] == [x.key for x in got_one]
+            for a, b in zip(got_many, got_one, strict=True):
+                np.testing.assert_array_equal(a.mean, b.mean)
+    assert one.rejections == many.rejections == {"unknown_observed_agent": 12, "non_finite": 1, "negative_std": 1}
+    assert one.completed == many.completed and one.pending == many.pending
+    _, rej = many.add_many("a0", ["a0"], [9], np.zeros((1, 3)), np.ones((1, 3)))
+    assert [r.reason for r in rej] == ["action_dim_mismatch"]
+    _, rej = many.add_many("nobody", ["a0", "a1"], [9, 9], np.zeros((2, 2)), np.ones((2, 2)))
+    assert [r.reason for r in rej] == ["unknown_policy"] * 2

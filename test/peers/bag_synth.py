@@ -82,7 +82,8 @@ def write_team_bag(path: Path, storage: str = "mcap", n_agents: int = 3, steps: 
     out = {"agents": agents, "samples": [], "snd": []}
     with BagWriter(path, storage=storage) as w:
         ts = w.typestore
-        PE, AD, SD = ts.types[POLICY_EVALUATION], ts.types["snd_msgs/msg/ActionDistribution"], ts.types[SYSTEM_DIVERSITY]
+        PE, SD = ts.types[POLICY_EVALUATION], ts.types[SYSTEM_DIVERSITY]
+        AD = ts.types["snd_msgs/msg/ActionDistribution"]
         OBS, H, T = ts.types[OBSERVATION], ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
         F64 = ts.types["std_msgs/msg/Float64"]
         for a in agents:
@@ -118,7 +119,8 @@ def write_team_bag(path: Path, storage: str = "mcap", n_agents: int = 3, steps: 
                     mean32[agents.index(nan_entry[1])] = np.nan
                 rows[p] = (mean32, std32)
                 if with_pe:
-                    dists = [AD(observed_agent_id=o, observation_step=step, mean=np.ascontiguousarray(mean32[i]), std=np.ascontiguousarray(std32[i]))
+                    dists = [AD(observed_agent_id=o, observation_step=step, mean=np.ascontiguousarray(mean32[i]),
+                                std=np.ascontiguousarray(std32[i]))
                              for i, o in enumerate(agents)]
                     w.write(f"/{p}/policy_evaluation", t + 10_000 + 1000 * j,
                             PE(header=header(t), agent_id=p, distributions=dists))

@@ -1,0 +1,245 @@
+"""analyze on generated bags (no DDS): windows against an independent computation, CSV/JSON/PNG outputs,
+sqlite3 == mcap, central mode == PolicyEvaluation path, live comparison, every bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent / "peers"))
+
+from bag_synth import ClosedFormPolicy, make_torchscript_policy, write_team_bag  # noqa: E402
+
+from snd_monitor.analyze import CSV_COLUMNS, main  # noqa: E402
+from snd_monitor.diversity import behavioral_distance_matrix, snd  # noqa: E402
+
+W, S = 40, 10
+
+
+def _csv(path: Path) -> list[dict]:
+    with path.open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def _run(args) -> int:
+    return main([str(a) for a in args] + ["--no-progress"])
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory):
+    root = tmp_path_factory.mktemp("an")
+    out = {}
+    for storage in ("mcap", "sqlite3"):
+        path = root / storage / "team"
+        path.parent.mkdir()
+        out[storage] = (path, write_team_bag(path, storage, n_agents=4, steps=230, with_snd=True, wind_at=120,
+                                             window=W, stride=S, nan_entry=("agent_1", "agent_2", 50),
+                                             garbage_pe_at=60))
+    return root, out
+
+
+@pytest.fixture(scope="module")
+def analysed(bags):
+    root, out = bags
+    dest = root / "out_mcap"
+    assert _run([out["mcap"][0], "--out", dest, "--window", W, "--stride", S]) == 0
+    return dest, out["mcap"][1]
+
+
+def test_csv_has_the_columns_and_windows_match_an_independent_computation(analysed):
+    dest, info = analysed
+    rows = _csv(dest / "snd.csv")
+    assert tuple(rows[0]) == CSV_COLUMNS
+    samples = info["samples"]
+    ends = [int(r["window_end"]) for r in rows]
+    assert ends[:3] == [0, 10, 20] and all(b - a == S for a, b in zip(ends[:-2], ends[1:-1], strict=True))
+    assert 0 < ends[-1] - ends[-2] <= S and ends[-1] == 229
+    for r in rows:
+        first, last = int(r["first_step"]), int(r["last_step"])
+        assert last == int(r["window_end"]) and last - first + 1 <= W and first == max(0, last - W + 1)
+        inside = [s for s in samples if first <= s[1] <= last]
+        assert int(r["samples"]) == len(inside) and int(r["n_agents"]) == 4
+        # independent: the batch distance matrix over exactly those samples (float32-exact inputs)
+        d = behavioral_distance_matrix(np.stack([s[2] for s in inside]), np.stack([s[3] for s in inside]))
+        assert abs(float(r["snd"]) - snd(d)) <= 1e-12
+        assert math.isfinite(float(r["hse"]))
+
+
+def test_whole_bag_snd_has_the_closed_form(tmp_path):
+    """Closed-form policies whose means differ by constant offsets (std equal per pair difference known):
+    W2(i, j) = sqrt(sum_k (off_i - off_j)^2 + sum_k (std_i - std_j)^2) for every observation."""
+    path = tmp_path / "cf"
+    write_team_bag(path, "mcap", n_agents=3, steps=30, action_dim=2)
+    assert _run([path, "--out", tmp_path / "o"]) == 0
+    bag = json.loads((tmp_path / "o" / "summary.json").read_text())["bags"][0]
+    pols = [ClosedFormPolicy(i, 2, 4) for i in range(3)]
+    expected = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            expected[i, j] = math.sqrt(np.sum((pols[i].offset - pols[j].offset) ** 2)
+                                       + np.sum((pols[i].std - pols[j].std) ** 2))
+    np.testing.assert_allclose(np.array(bag["distance_matrix"]), expected, atol=1e-6)
+    assert abs(bag["snd"] - expected[np.triu_indices(3, 1)].mean()) <= 1e-6
+    assert bag["agent_ids"] == ["agent_0", "agent_1", "agent_2"]
+    np.testing.assert_allclose(bag["contributions"], expected.sum(1) / expected.sum(), atol=1e-6)
+
+
+def test_summary_counts_rejections_and_reports_live_agreement(analysed):
+    dest, info = analysed
+    bag = json.loads((dest / "summary.json").read_text())["bags"][0]
+    counts = bag["counts"]
+    assert counts["rejected"] == {"non_finite": 1}
+    assert counts["incomplete_missing_policy"] == {"agent_1": 1}
+    assert counts["malformed_messages"] == {"/agent_0/policy_evaluation": 1}
+    assert bag["samples"] == len(info["samples"])
+    live = bag["live_comparison"]
+    assert live["messages"] == len(info["snd"]) == live["compared"] and live["sample_count_mismatches"] == 0
+    assert live["max_abs_diff_snd"] <= 1e-12 and live["max_abs_diff_matrix"] <= 1e-12
+    rows = _csv(dest / "live_vs_recomputed.csv")
+    assert [int(r["last_step"]) for r in rows] == [m["last_step"] for m in info["snd"]]
+    assert [d["value"] for d in bag["disturbances"]] == [0.0, 2.0]
+    assert abs(bag["disturbances"][1]["step"] - 120) <= 1
+
+
+def test_pngs_are_real_images(analysed):
+    from matplotlib.image import imread
+
+    dest, _info = analysed
+    for name in ("snd_over_steps.png", "distance_matrix.png", "contributions.png"):
+        path = dest / name
+        assert path.stat().st_size > 15_000, name
+        img = imread(path)
+        assert img.shape[0] > 300 and img.shape[1] > 300
+        colours = np.unique((img[..., :3] * 255).astype(np.uint8).reshape(-1, 3), axis=0)
+        assert len(colours) > 20, (name, len(colours))
+
+
+def test_sqlite3_and_mcap_give_identical_csvs(bags):
+    root, out = bags
+    texts = []
+    for storage in ("mcap", "sqlite3"):
+        dest = root / f"id_{storage}"
+        assert _run([out[storage][0], "--out", dest, "--window", W, "--stride", S]) == 0
+        texts.append((dest / "snd.csv").read_bytes())
+    assert texts[0] == texts[1] and texts[0].count(b"\n") > 10
+
+
+def test_central_mode_equals_policy_evaluation_path(tmp_path):
+    policies = {f"agent_{i}": make_torchscript_policy(tmp_path / f"agent_{i}.pt", seed=i) for i in range(3)}
+    from snd_monitor.policy import load_policy
+
+    loaded = {a: load_policy(p) for a, p in policies.items()}
+    write_team_bag(tmp_path / "pe", "mcap", n_agents=3, steps=80, policies=loaded)
+    write_team_bag(tmp_path / "obs", "mcap", n_agents=3, steps=80, policies=loaded, with_pe=False, with_obs=True)
+    assert _run([tmp_path / "pe", "--out", tmp_path / "o_pe", "-w", 20, "-s", 5]) == 0
+    # file stems name the agents; one given as id=path
+    specs = [str(policies["agent_0"]), str(policies["agent_1"]), f"agent_2={policies['agent_2']}"]
+    assert _run([tmp_path / "obs", "--out", tmp_path / "o_c", "-w", 20, "-s", 5, "--policies", *specs]) == 0
+    a, b = _csv(tmp_path / "o_pe" / "snd.csv"), _csv(tmp_path / "o_c" / "snd.csv")
+    assert len(a) == len(b) > 10
+    for x, y in zip(a, b, strict=True):
+        assert (x["first_step"], x["last_step"], x["samples"]) == (y["first_step"], y["last_step"], y["samples"])
+        assert abs(float(x["snd"]) - float(y["snd"])) <= 1e-6
+    assert json.loads((tmp_path / "o_c" / "summary.json").read_text())["bags"][0]["mode"] == "central"
+
+
+def test_several_bags_overlay_with_labels(bags, tmp_path):
+    _root, out = bags
+    other = tmp_path / "homogeneous"
+    write_team_bag(other, "mcap", n_agents=4, steps=100)
+    assert _run([out["mcap"][0], other, "--out", tmp_path / "o", "-w", W, "-s", S]) == 0
+    rows = _csv(tmp_path / "o" / "snd.csv")
+    assert {r["bag"] for r in rows} == {"team", "homogeneous"}
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert [b["label"] for b in summary["bags"]] == ["team", "homogeneous"]
+    assert (tmp_path / "o" / "snd_over_steps.png").stat().st_size > 15_000
+
+
+def test_not_a_bag_exits_nonzero_with_a_clear_message(tmp_path, capsys):
+    bad = tmp_path / "notes.txt"
+    bad.write_text("not a bag")
+    assert _run([bad, "--out", tmp_path / "o"]) == 1
+    err = capsys.readouterr().err
+    assert "not a bag" in err and str(bad) in err
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["bags"][0]["usable"] is False
+
+
+def test_bag_without_policy_evaluations_says_what_is_needed(tmp_path, capsys):
+    path = tmp_path / "obs_only"
+    write_team_bag(path, "mcap", n_agents=2, steps=10, with_pe=False, with_obs=True)
+    assert _run([path, "--out", tmp_path / "o"]) == 1
+    err = capsys.readouterr().err
+    assert "no snd_msgs/msg/PolicyEvaluation" in err and "--policies" in err
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_truncated_bag_is_analysed_as_far_as_readable(tmp_path, storage, capsys):
+    path = tmp_path / "cut"
+    write_team_bag(path, storage, n_agents=4, steps=3000)
+    file = next(p for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
+    data = file.read_bytes()
+    file.write_bytes(data[: int(len(data) * 0.55)])
+    assert _run([path, "--out", tmp_path / "o", "-w", 50, "-s", 50]) == 0
+    bag = json.loads((tmp_path / "o" / "summary.json").read_text())["bags"][0]
+    assert 0 < bag["samples"] < 3000 * 4
+    assert any("lost" in p for p in bag["problems"]), bag["problems"]
+    assert "!" in capsys.readouterr().out  # the problems are in the table
+
+
+def test_nothing_usable_in_a_corrupted_bag_exits_nonzero(tmp_path):
+    path = tmp_path / "broken"
+    write_team_bag(path, "mcap", n_agents=2, steps=20)
+    file = path / "broken.mcap"
+    file.write_bytes(file.read_bytes()[:200])
+    assert _run([path, "--out", tmp_path / "o"]) == 1
+
+
+def test_topics_of_unknown_type_are_skipped_and_listed(tmp_path):
+    import sqlite3
+
+    path = tmp_path / "mixed"
+    write_team_bag(path, "sqlite3", n_agents=2, steps=20, wind_at=5)
+    db = sqlite3.connect(path / "mixed.db3")
+    db.execute("UPDATE topics SET type='acme_msgs/msg/Gust' WHERE name='/sim/disturbance'")
+    db.execute("DELETE FROM message_definitions WHERE topic_type='std_msgs/msg/Float64'")
+    db.commit()
+    db.close()
+    meta = path / "metadata.yaml"
+    meta.write_text(meta.read_text().replace("std_msgs/msg/Float64", "acme_msgs/msg/Gust"))
+    assert _run([path, "--out", tmp_path / "o"]) == 0
+    bag = json.loads((tmp_path / "o" / "summary.json").read_text())["bags"][0]
+    assert bag["unknown_topics"] == {"/sim/disturbance": "acme_msgs/msg/Gust"}
+    assert bag["samples"] == 40
+
+
+def test_bad_arguments_are_usage_errors(tmp_path, bags):
+    _root, out = bags
+    assert _run([out["mcap"][0], "--out", tmp_path / "o", "--window", 0]) == 2
+    assert _run([out["mcap"][0], "--out", tmp_path / "o", "--policies", tmp_path / "missing.pt"]) == 2
+
+
+def test_python_dash_m_entry_point(analysed, tmp_path):
+    dest, _ = analysed
+    src = dest.parent / "mcap" / "team"
+    copy = tmp_path / "team"
+    shutil.copytree(src, copy)
+    res = subprocess.run([sys.executable, "-m", "snd_monitor.analyze", str(copy), "--out", str(tmp_path / "o"),
+                          "-w", str(W), "-s", str(S), "--no-progress"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "SND" in res.stdout and (tmp_path / "o" / "snd.csv").read_bytes() == (dest / "snd.csv").read_bytes()
+
+
+def test_analysis_modules_do_not_import_rclpy():
+    code = ("import sys, snd_monitor.analyze, snd_monitor.bag, snd_monitor.plots; "
+            "print(any(m == 'rclpy' or m.startswith('rclpy.') for m in sys.modules))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and res.stdout.strip() == "False", res.stdout + res.stderr

@@ -1,0 +1,150 @@
+"""The sim_bridge node over real DDS: lockstep with real policy_nodes reaches step N with every step's observations
+published exactly once; a bad action is rejected and counted and the sim goes on; bad parameters fail clearly."""
+
+from __future__ import annotations
+
+import subprocess
+import time
+from collections import Counter
+
+import numpy as np
+import pytest
+from ros_helpers import Proc, executable, require_workspace, ros_env, wait_for
+
+N_STEPS = 60
+
+
+@pytest.fixture
+def rclpy_node():
+    import rclpy
+
+    rclpy.init()
+    node = rclpy.create_node("bridge_test")
+    yield node
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+@pytest.mark.parametrize("n_agents", [2, 4])
+def test_lockstep_with_real_policy_nodes_publishes_every_step_once(n_agents, tmp_path, rclpy_node):
+    require_workspace()
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from sim_bridge.policies import export_reference_policies
+    from snd_msgs.msg import Action, Observation
+
+    node = rclpy_node
+    agents = [f"agent_{i}" for i in range(n_agents)]
+    seen: Counter = Counter()
+    stats: dict[str, str] = {}
+    qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
+    for a in agents:
+        node.create_subscription(Observation, f"/{a}/observation",
+                                 lambda m: seen.update([(m.agent_id, m.step)]), qos)
+
+    def on_diag(msg):
+        for st in msg.status:
+            if st.name == "sim_bridge":
+                stats.update({kv.key: kv.value for kv in st.values})
+
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, qos)
+    policies = export_reference_policies("navigation", "heterogeneous", tmp_path / "pol", n_agents=n_agents)
+    team = "[" + ",".join(f"'{a}'" for a in agents) + "]"
+    procs = [Proc([executable("policy_node"), "--ros-args", "-r", f"__ns:=/{a}", "-p", f"agent_id:={a}",
+                   "-p", f"policy:={pol}", "-p", f"team:={team}", "-p", "action_mode:=mean"],
+                  log=tmp_path / f"{a}.log") for a, pol in zip(agents, policies, strict=True)]
+    procs.append(Proc([executable("sim_bridge"), "--ros-args", "-p", "scenario:=navigation",
+                       "-p", f"scenario_args:=\"{{n_agents: {n_agents}, max_steps: 25}}\"", "-p", "mode:=lockstep",
+                       "-p", "rate:=0.0", "-p", "action_timeout:=2.0", "-p", f"max_total_steps:={N_STEPS}",
+                       "-p", f"min_observation_subscribers:={n_agents + 1}"],
+                      log=tmp_path / "bridge.log"))
+    spin = lambda: rclpy.spin_once(node, timeout_sec=0.05)  # noqa: E731
+    try:
+        wait_for(lambda: any(s >= 10 for _, s in seen), 60, spin, "the bridge to reach step 10")
+        # (created only now: the bridge waits for an action publisher per robot before step 0, and this one must
+        # not stand in for agent_0's policy node)
+        bad_action_pub = node.create_publisher(Action, "/agent_0/action", qos)
+        wait_for(lambda: bad_action_pub.get_subscription_count() > 0, 10, spin, "the bridge to see the publisher")
+        bad = Action(agent_id="agent_0", step=0, data=[float("nan"), 0.0])
+        bad_action_pub.publish(bad)
+        bad_action_pub.publish(Action(agent_id="agent_0", step=0, data=[1.0, 2.0, 3.0]))
+        wait_for(lambda: all(seen[(a, N_STEPS)] for a in agents), 90, spin, f"step {N_STEPS} from every agent")
+        wait_for(lambda: int(stats.get("step", 0)) >= N_STEPS and
+                 int(stats.get("rejected_action_non_finite", 0)) >= 1, 10, spin, "the bridge's diagnostics")
+        for p in procs:
+            assert p.popen.poll() is None, f"a process died:\n{p.output()}"
+    finally:
+        for p in procs:
+            p.interrupt()
+            p.stop()
+    expected = {(a, s) for a in agents for s in range(N_STEPS + 1)}
+    assert set(seen) == expected, f"missing {sorted(expected - set(seen))[:5]}, extra {sorted(set(seen) - expected)[:5]}"
+    assert all(count == 1 for count in seen.values()), [k for k, c in seen.items() if c != 1][:5]
+    assert int(stats.get("rejected_action_wrong_length", 0)) >= 1
+    assert int(stats.get("action_timeouts", 0)) == 0, stats
+    assert int(stats["episode"]) == N_STEPS // 25  # episodes of 25 steps: resets announced, steps keep counting
+
+
+def test_realtime_mode_holds_the_last_action_and_applies_live_wind(tmp_path, rclpy_node):
+    """Realtime mode steps at the given rate with no actions at all (zero-order hold of zeros) and the `wind`
+    parameter changes the disturbance while running."""
+    require_workspace()
+    import rclpy
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64
+
+    from snd_msgs.msg import Observation
+
+    node = rclpy_node
+    steps: list[int] = []
+    wind: list[float] = []
+    node.create_subscription(Observation, "/agent_0/observation", lambda m: steps.append(m.step), 50)
+    node.create_subscription(Float64, "/sim/disturbance", lambda m: wind.append(m.data),
+                             QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    proc = Proc([executable("sim_bridge"), "--ros-args", "-p", "scenario:=wind_flocking", "-p", "mode:=realtime",
+                 "-p", "rate:=50.0", "-p", "wind:=1.5"], log=tmp_path / "bridge.log")
+    spin = lambda: rclpy.spin_once(node, timeout_sec=0.05)  # noqa: E731
+    try:
+        wait_for(lambda: len(steps) > 20 and wind and wind[-1] == 1.5, 30, spin, "realtime steps and wind 1.5")
+        client = node.create_client(SetParameters, "/sim_bridge/set_parameters")
+        assert client.wait_for_service(timeout_sec=10)
+        value = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=0.25)
+        future = client.call_async(SetParameters.Request(parameters=[Parameter(name="wind", value=value)]))
+        wait_for(future.done, 10, spin, "set_parameters")
+        assert future.result().results[0].successful
+        wait_for(lambda: wind[-1] == 0.25, 10, spin, "the disturbance topic to show the new wind")
+        assert proc.popen.poll() is None
+    finally:
+        proc.interrupt()
+        proc.stop()
+    assert np.all(np.diff(steps) > 0)
+
+
+@pytest.mark.parametrize("params, message", [
+    (["-p", "scenario:=warehouse"], "scenario 'warehouse' unknown"),
+    (["-p", "mode:=turbo"], "mode must be"),
+    (["-p", "disturbance_schedule:=10:gravity=3"], "unknown key 'gravity'"),
+    (["-p", "scenario:=navigation", "-p", "wind:=2.0"], "has no wind"),
+])
+def test_bad_parameters_give_a_clear_startup_error(params, message):
+    require_workspace()
+    out = subprocess.run([str(executable("sim_bridge")), "--ros-args", *params], env=ros_env(), capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert message in out.stderr
+
+
+def test_schedule_parser():
+    from sim_bridge.bridge_node import parse_schedule
+
+    assert parse_schedule("300:wind=2; 0:wind=0,700:wind=0.5") == [(0, "wind", 0.0), (300, "wind", 2.0),
+                                                                    (700, "wind", 0.5)]
+    for bad in ("x:wind=1", "10:wind", "-5:wind=1", "10:wind=nan"):
+        with pytest.raises(ValueError):
+            parse_schedule(bad)
+    time.sleep(0)
