@@ -2,6 +2,7 @@
 SHELL := /bin/bash
 .DEFAULT_GOAL := help
 ENV := . scripts/env.sh &&
+BIN := install/snd_monitor/lib/snd_monitor
 PYTEST_ARGS ?=
 
 .PHONY: help bootstrap test lint demo bench reproduce clean
@@ -22,10 +23,10 @@ test: bootstrap lint
 	@$(ENV) python -m pytest -q -p no:cacheprovider $(PYTEST_ARGS)
 
 demo: bootstrap
-	@$(ENV) demo
+	@$(ENV) $(BIN)/demo $(DEMO_ARGS)
 
 reproduce: bootstrap
-	@$(ENV) reproduce
+	@$(ENV) $(BIN)/reproduce $(REPRODUCE_ARGS)
 
 bench: bootstrap
 	@$(ENV) python bench/run_all.py

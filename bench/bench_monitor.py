@@ -19,7 +19,7 @@ import subprocess
 import sys
 import threading
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -282,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")),
                platform.processor())
-    print(f"bench_monitor: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.node()}, {cpu}, "
+    print(f"bench_monitor: {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.node()}, {cpu}, "
           f"{os.cpu_count()} cores, Python {platform.python_version()}, ROS_DOMAIN_ID {os.environ['ROS_DOMAIN_ID']}",
           flush=True)
     bench = Bench()

@@ -8,7 +8,7 @@ config/team.yaml (policy nodes) and config/monitor.yaml (monitor). Needs a ROS 2
 launch_ros (not part of the PyPI wheels this repository is tested with).
 """
 
-import os
+import os  # noqa: I001 - "launch" is the ROS package here, not this repo's launch/ folder
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription

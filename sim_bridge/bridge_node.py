@@ -5,7 +5,8 @@ step) and subscribes ``/<agent_id>/action`` (snd_msgs/Action). Team-wide topics:
 
 - ``/sim/reward``       std_msgs/Float64MultiArray, per-agent reward of the last step (layout label = agent ids)
 - ``/sim/episode``      std_msgs/UInt32, episode index, published (latched) at every reset
-- ``/sim/disturbance``  std_msgs/Float64, current wind strength (m/s^2), latched, published when it changes
+- ``/sim/disturbance``  std_msgs/Float64, current disturbance value (wind m/s^2, or navigation goal_spread),
+                        latched, published when it changes
 - ``/sim/events``       std_msgs/String, one line per event ("step=300 wind=2.0", "step=512 reset episode=3")
 - ``/sim/markers``      visualization_msgs/MarkerArray of the scene (RViz / Foxglove), at most 10 Hz
 - ``/clock``            rosgraph_msgs/Clock, sim time = step * dt (lockstep mode only)
@@ -34,6 +35,8 @@ import yaml
 
 from sim_bridge import SCENARIOS
 
+# Disturbance key -> scenario setter; the scenario attribute of the same name holds the current value.
+DISTURBANCES = {"wind": "set_wind", "goal_spread": "set_goal_spread"}
 STATUS_PERIOD_S = 1.0
 MARKER_PERIOD_S = 0.1
 
@@ -41,7 +44,8 @@ MARKER_PERIOD_S = 0.1
 def parse_schedule(text: str) -> list[tuple[int, str, float]]:
     """Parse a disturbance schedule "STEP:KEY=VALUE; ..." (e.g. "0:wind=0; 300:wind=2; 700:wind=0").
 
-    Returns [(step, key, value)] sorted by step. Supported keys: ``wind``. Raises ValueError on anything else.
+    Returns [(step, key, value)] sorted by step. Keys: ``wind`` (wind_flocking, m/s^2) and ``goal_spread``
+    (navigation, 1 = goals as spawned, 0 = merged at their centroid). Raises ValueError on anything else.
     """
     events = []
     for item in filter(None, (part.strip() for part in text.replace(",", ";").split(";"))):
@@ -51,8 +55,9 @@ def parse_schedule(text: str) -> list[tuple[int, str, float]]:
             step, key, value = int(step_text), key.strip(), float(value_text)
         except ValueError as err:
             raise ValueError(f"disturbance_schedule entry {item!r} is not STEP:KEY=VALUE ({err})") from None
-        if key != "wind":
-            raise ValueError(f"disturbance_schedule entry {item!r}: unknown key {key!r} (supported: wind)")
+        if key not in DISTURBANCES:
+            raise ValueError(f"disturbance_schedule entry {item!r}: unknown key {key!r} (supported: "
+                             f"{', '.join(DISTURBANCES)})")
         if step < 0 or not math.isfinite(value):
             raise ValueError(f"disturbance_schedule entry {item!r}: step must be >= 0 and value finite")
         events.append((step, key, value))
@@ -176,8 +181,11 @@ class SimBridgeNode:
             raise ValueError(f"action_timeout must be > 0 s, got {self.action_timeout}")
         self.schedule = parse_schedule(schedule_text)
         self.scenario = make_scenario(self.scenario_name, scenario_args, self.seed, obs_noise)
-        if (self.schedule or wind0 >= 0) and not hasattr(self.scenario, "set_wind"):
-            raise ValueError(f"scenario {self.scenario_name} has no wind; drop wind/disturbance_schedule")
+        if wind0 >= 0 and not hasattr(self.scenario, "set_wind"):
+            raise ValueError(f"scenario {self.scenario_name} has no wind; drop the wind parameter")
+        for _, key, _ in self.schedule:
+            if not hasattr(self.scenario, DISTURBANCES[key]):
+                raise ValueError(f"scenario {self.scenario_name} has no {key}; fix disturbance_schedule")
         if wind0 >= 0:
             self.scenario.set_wind(float(wind0))
 
@@ -337,9 +345,9 @@ class SimBridgeNode:
     def _apply_schedule(self, step: int) -> bool:
         changed = False
         for at, key, value in self.schedule:
-            if at == step and key == "wind":
-                self.scenario.set_wind(value)
-                self._event(f"step={step} wind={value}")
+            if at == step:
+                getattr(self.scenario, DISTURBANCES[key])(value)
+                self._event(f"step={step} {key}={value}")
                 changed = True
         return changed
 
@@ -365,9 +373,10 @@ class SimBridgeNode:
             self.marker_pub.publish(marker_array(prims, self.frame_id, stamp))
 
     def _publish_disturbance(self) -> None:
-        wind = getattr(self.scenario, "wind", None)
-        if wind is not None:
-            self.disturbance_pub.publish(self._Float64(data=float(wind)))
+        for key in DISTURBANCES:
+            value = getattr(self.scenario, key, None)
+            if value is not None:
+                self.disturbance_pub.publish(self._Float64(data=float(value)))
 
     def _event(self, text: str) -> None:
         self.events_pub.publish(self._String(data=text))

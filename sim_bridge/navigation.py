@@ -91,7 +91,24 @@ class Navigation(Scenario):
         ]
         self._layout_check(self.obs_layout, self.obs_dim)
         self.goals = np.zeros((self.n_goals, 2))
+        self._spawn_goals = self.goals.copy()
+        self.goal_spread = 1.0
         self.bodies: list[pymunk.Body] = []
+
+    def set_goal_spread(self, factor: float) -> None:
+        """Move the goals towards (factor < 1) or back from their centroid: g = c + factor (g_spawn - c).
+
+        factor 1 = goals as spawned, 0 = every goal at the centroid (the task then needs no diversity: every
+        agent's policy steers to the same point). A disturbance for live demos; kept across episode resets.
+        """
+        factor = float(factor)
+        if not (np.isfinite(factor) and factor >= 0):
+            raise ValueError(f"goal_spread must be a finite value >= 0, got {factor}")
+        self.goal_spread = factor
+        centre = self._spawn_goals.mean(axis=0)
+        self.goals = centre + factor * (self._spawn_goals - centre)
+        if self.bodies:
+            self._prev_dist = self._goal_dists()
 
     # --------------------------------------------------------------------------------------------- physics
     def _build(self) -> None:
@@ -113,7 +130,9 @@ class Navigation(Scenario):
                 if np.min(np.linalg.norm(others - gpos, axis=1)) >= self.goal_clearance:
                     break
             goals[j] = gpos
-        self.goals = goals
+        self._spawn_goals = goals
+        self.bodies = []
+        self.set_goal_spread(self.goal_spread)
         self.bodies = []
         mask = CAT_AGENT if self.collisions else 0
         for i in range(n):

@@ -6,8 +6,11 @@ Starts real nodes as separate processes, all from the install tree: the pymunk `
 contributions, the sim step and diagnostics warnings. At the end (or on Ctrl-C) every process is stopped (SIGINT,
 then SIGKILL for stragglers: no orphans), the bag is closed, and the analyser writes the CSV and figures.
 
-Default: ``wind_flocking`` with the wind switched on and off during the run, so diversity moves. Discovery stays on
-loopback (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) unless the caller set the variable.
+Default: ``navigation`` with 4 agents, each with its own goal; a third of the way in the goals are merged at their
+centroid (the task then needs no diversity: SND falls to 0), later they are spread again (SND comes back).
+``--scenario wind_flocking`` switches the wind on and off instead (with the hand-written role policies SND moves
+only a little there: the roles differ whatever the wind). Discovery stays on loopback
+(ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) unless the caller set the variable.
 """
 
 from __future__ import annotations
@@ -27,8 +30,10 @@ SPARK = "▁▂▃▄▅▆▇█"
 
 # Per scenario: kwargs, a disturbance schedule as (fraction of the run, wind) and the monitor window (steps).
 DEFAULTS = {
-    "wind_flocking": {"kwargs": {"max_steps": 100000}, "schedule": [(0.0, 0.0), (0.3, 2.0), (0.65, 0.0)]},
-    "navigation": {"kwargs": {"n_agents": 4, "max_steps": 200}, "schedule": []},
+    "wind_flocking": {"kwargs": {"max_steps": 100000},
+                      "schedule": [(0.0, "wind", 0.0), (0.3, "wind", 2.0), (0.65, "wind", 0.0)]},
+    "navigation": {"kwargs": {"n_agents": 4, "max_steps": 100000},
+                   "schedule": [(0.0, "goal_spread", 1.0), (0.35, "goal_spread", 0.0), (0.7, "goal_spread", 1.0)]},
     "rowing": {"kwargs": {"n_agents": 4, "max_steps": 200}, "schedule": []},
     "joint_passage_size": {"kwargs": {}, "schedule": []},
     "joint_passage": {"kwargs": {}, "schedule": []},
@@ -162,7 +167,7 @@ class LiveView:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scenario", default="wind_flocking", choices=sorted(DEFAULTS))
+    ap.add_argument("--scenario", default="navigation", choices=sorted(DEFAULTS))
     ap.add_argument("--policies", default="heterogeneous", choices=["heterogeneous", "homogeneous"])
     ap.add_argument("--duration", type=float, default=60.0, help="run time in seconds (default 60)")
     ap.add_argument("--out", type=Path, default=Path("demo_output"), help="output folder (default demo_output/)")
@@ -195,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     policies = export_reference_policies(args.scenario, args.policies, out / "policies", **kwargs)
     agent_ids = [f"agent_{i}" for i in range(len(policies))]
     total_steps = int(args.duration * args.rate)
-    schedule = "; ".join(f"{int(frac * total_steps)}:wind={w}" for frac, w in cfg["schedule"])
+    schedule = "; ".join(f"{int(frac * total_steps)}:{key}={value}" for frac, key, value in cfg["schedule"])
     kwargs_yaml = "{" + ", ".join(f"{k}: {v}" for k, v in kwargs.items()) + "}"
     team_list = "[" + ", ".join(f"'{a}'" for a in agent_ids) + "]"
 

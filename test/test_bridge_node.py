@@ -31,9 +31,9 @@ def test_lockstep_with_real_policy_nodes_publishes_every_step_once(n_agents, tmp
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from snd_msgs.msg import Action, Observation
 
     from sim_bridge.policies import export_reference_policies
-    from snd_msgs.msg import Action, Observation
 
     node = rclpy_node
     agents = [f"agent_{i}" for i in range(n_agents)]
@@ -80,7 +80,8 @@ def test_lockstep_with_real_policy_nodes_publishes_every_step_once(n_agents, tmp
             p.interrupt()
             p.stop()
     expected = {(a, s) for a in agents for s in range(N_STEPS + 1)}
-    assert set(seen) == expected, f"missing {sorted(expected - set(seen))[:5]}, extra {sorted(set(seen) - expected)[:5]}"
+    missing, extra = sorted(expected - set(seen))[:5], sorted(set(seen) - expected)[:5]
+    assert set(seen) == expected, f"missing {missing}, extra {extra}"
     assert all(count == 1 for count in seen.values()), [k for k, c in seen.items() if c != 1][:5]
     assert int(stats.get("rejected_action_wrong_length", 0)) >= 1
     assert int(stats.get("action_timeouts", 0)) == 0, stats
@@ -95,9 +96,8 @@ def test_realtime_mode_holds_the_last_action_and_applies_live_wind(tmp_path, rcl
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-    from std_msgs.msg import Float64
-
     from snd_msgs.msg import Observation
+    from std_msgs.msg import Float64
 
     node = rclpy_node
     steps: list[int] = []
@@ -129,6 +129,7 @@ def test_realtime_mode_holds_the_last_action_and_applies_live_wind(tmp_path, rcl
     (["-p", "scenario:=warehouse"], "scenario 'warehouse' unknown"),
     (["-p", "mode:=turbo"], "mode must be"),
     (["-p", "disturbance_schedule:=10:gravity=3"], "unknown key 'gravity'"),
+    (["-p", "scenario:=rowing", "-p", "disturbance_schedule:=10:wind=3"], "has no wind"),
     (["-p", "scenario:=navigation", "-p", "wind:=2.0"], "has no wind"),
 ])
 def test_bad_parameters_give_a_clear_startup_error(params, message):

@@ -146,14 +146,16 @@ def test_separate_processes_with_a_policy_killed_and_restarted(tmp_path):
             return min(steps) if steps else None
 
         session.spin_until(lambda: alive() and rejoin_step() is not None, 90, "the restarted policy evaluating")
-        back = rejoin_step()
-        session.spin_until(lambda: alive() and rec.matching_report(AGENTS, back + 2) is not None, 60,
+        # the monitor has re-admitted it once /diagnostics says OK: every sample of a later step needs it again
+        n_diag = len(rec.diagnostics)
+        session.spin_until(lambda: len(rec.diagnostics) > n_diag and diagnostics_level(
+            rec.diagnostics[-1], f"snd_monitor: agent {AGENTS[2]}") == b"\x00", 20, "agent OK again")
+        back = rec.step
+        session.spin_until(lambda: alive() and rec.matching_report(AGENTS, back) is not None, 60,
                            "reports with the restarted policy")
-        report = rec.matching_report(AGENTS, back + 2)
+        report = rec.matching_report(AGENTS, back)
         assert_report_matches(rec.evaluations, report)
         assert list(report.agent_ids)[-1] == AGENTS[2]  # it rejoined the window as a new agent
-        session.spin_until(lambda: diagnostics_level(rec.diagnostics[-1], f"snd_monitor: agent {AGENTS[2]}")
-                           == b"\x00", 10, "agent OK again")
     finally:
         session.close()
         for p in [*procs, monitor, restarted]:
