@@ -228,7 +228,9 @@ def main(argv: list[str] | None = None) -> int:
         time.sleep(3.0)  # let policy nodes and the monitor come up and discover before the first step
         bridge_args = [package_executable("sim_bridge"), "--ros-args", "-p", f"scenario:={args.scenario}",
                        "-p", f'scenario_args:="{kwargs_yaml}"', "-p", f"seed:={args.seed}", "-p", "mode:=lockstep",
-                       "-p", f"rate:={args.rate}", "-p", f"max_total_steps:={total_steps}"]
+                       "-p", f"rate:={args.rate}", "-p", f"max_total_steps:={total_steps}",
+                       # step 0 waits until every policy node *and* the recorder subscribe: nothing unrecorded
+                       "-p", f"min_observation_subscribers:={len(agent_ids) + 1}"]
         if schedule:
             bridge_args += ["-p", f"disturbance_schedule:={schedule}"]
         team.start("sim_bridge", bridge_args)

@@ -175,15 +175,45 @@ def _kernel(mean_a, std_a, mean_b, std_b, metric: str, std_floor: float, axis: i
 
 def _sample_pair_distances(mean, std, iu0, iu1, metric: str, std_floor: float) -> np.ndarray:
     """f(pi_iu0[k], pi_iu1[k]) for one observation: mean, std [m, A] -> [P] (no validation)."""
+    return _batch_pair_distances(mean[None], std[None], iu0, iu1, metric, std_floor)[0]
+
+
+def _batch_pair_distances(mean, std, iu0, iu1, metric: str, std_floor: float) -> np.ndarray:
+    """f(pi_iu0[p](o_k), pi_iu1[p](o_k)) for k observations: mean, std [k, m, A] -> [k, P] (no validation).
+
+    One numpy pass for all k samples; ``DiversityWindow.add`` uses it with k = 1, so a sample's distances are
+    the same bits whether it arrives through ``add`` or ``add_many``.
+    """
     if metric == "wasserstein":
-        both = np.concatenate((mean, std), axis=1)
-        diff = both.take(iu0, axis=0) - both.take(iu1, axis=0)
-        return np.sqrt(np.einsum("pk,pk->p", diff, diff))
+        both = np.concatenate((mean, std), axis=2)
+        diff = both.take(iu0, axis=1) - both.take(iu1, axis=1)
+        return np.sqrt(np.einsum("kpa,kpa->kp", diff, diff))
     if metric == "mean_l2":
-        diff = mean.take(iu0, axis=0) - mean.take(iu1, axis=0)
-        return np.sqrt(np.einsum("pk,pk->p", diff, diff))
-    return _kernel(mean.take(iu0, axis=0), std.take(iu0, axis=0), mean.take(iu1, axis=0),
-                   std.take(iu1, axis=0), metric, std_floor)
+        diff = mean.take(iu0, axis=1) - mean.take(iu1, axis=1)
+        return np.sqrt(np.einsum("kpa,kpa->kp", diff, diff))
+    return _kernel(mean.take(iu0, axis=1), std.take(iu0, axis=1), mean.take(iu1, axis=1),
+                   std.take(iu1, axis=1), metric, std_floor)
+
+
+def _exact_column_sums(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column sums of ``values`` [k, P] as (sum [P], error [P]) with sum + error = the exact sum to ~eps^2.
+
+    Pairwise reduction with Knuth's TwoSum on every addition (vectorised over rows, log2(k) levels): each
+    level's rounding errors are exact and are added up separately, so the only rounding left is in that sum of
+    error terms, about eps * (sum of |errors|) <= eps^2 * log2(k) * (sum of |values|). This is what one TwoSum
+    per value (``DiversityWindow.add``) guarantees too, so a batch keeps the window's stability bound.
+    """
+    err = np.zeros(values.shape[1])
+    x = values
+    while x.shape[0] > 1:
+        half = x.shape[0] // 2
+        a = x[0:2 * half:2]
+        b = x[1:2 * half:2]
+        t = a + b
+        bp = t - a
+        err += ((a - (t - bp)) + (b - bp)).sum(axis=0)
+        x = np.concatenate((t, x[2 * half:])) if x.shape[0] % 2 else t
+    return x[0].copy(), err
 
 
 def gaussian_distance(mean_a, std_a, mean_b, std_b, metric: str = "wasserstein", *,
@@ -623,6 +653,15 @@ class _Layout:
         return self.flat
 
 
+class _FreshKeyType:
+    """A key never in a window (add_many checks its keys itself, then reuses add's agent/shape/value checks)."""
+
+    __slots__ = ()
+
+
+_FreshKey = _FreshKeyType()
+
+
 class DiversityWindow:
     """Incremental behavioural distance matrix over a sliding window of observations, for live use.
 
@@ -722,7 +761,7 @@ class DiversityWindow:
             self._triu[m] = pair
         return pair
 
-    def _validate(self, observation_key, mean, std, agent_ids, step):
+    def _validate(self, observation_key, mean, std, agent_ids, step, check_values: bool = True):
         try:
             hash(observation_key)
         except TypeError as exc:
@@ -772,8 +811,9 @@ class DiversityWindow:
         def describe(idx):
             return f"for agent {ids[idx[0]]!r} (row {idx[0]}), action dimension {idx[1]}"
 
-        _check_values(mu, "mean", False, describe)
-        _check_values(sd, "std", True, describe)
+        if check_values:
+            _check_values(mu, "mean", False, describe)
+            _check_values(sd, "std", True, describe)
         return step, mu, sd, ids
 
     def add(self, observation_key: Hashable, mean, std, agent_ids: Sequence[str] | None = None,
@@ -797,27 +837,7 @@ class DiversityWindow:
         # --- from here on nothing can fail: mutate
         if self._action_dim is None:
             self._action_dim = mu.shape[1]
-        ids_key = tuple(ids)
-        if self._last_layout is not None and self._last_layout[0] == ids_key:
-            layout = self._last_layout[1]
-        else:
-            slots = []
-            for a in ids:
-                s = self._slot_of.get(a)
-                if s is None:
-                    s = self._new_slot()
-                    self._slot_of[a] = s
-                    self._ids.append(a)
-                    self._read_cache = None
-                slots.append(s)
-            slots_key = tuple(slots)
-            layout = self._layouts.get(slots_key)
-            if layout is None:
-                if len(self._layouts) > 4096:
-                    self._layouts.clear()
-                layout = _Layout(np.asarray(slots, dtype=np.intp), iu0, iu1)
-                self._layouts[slots_key] = layout
-            self._last_layout = (ids_key, layout)
+        layout = self._layout_for(ids, iu0, iu1)
         if m > 1:
             self._accumulate(layout.flat_for(self._cap), dists, +1)
         self._slot_ref[layout.slots] += 1
@@ -828,6 +848,176 @@ class DiversityWindow:
         if self._last_step is None or len(self._heap) == 1 or step > self._last_step:
             self._last_step = step
         self._evict()
+
+    def _layout_for(self, ids: list[str], iu0: np.ndarray, iu1: np.ndarray) -> _Layout:
+        """The layout of a sample over ``ids`` (agents not yet in the window join, in this order)."""
+        ids_key = tuple(ids)
+        if self._last_layout is not None and self._last_layout[0] == ids_key:
+            return self._last_layout[1]
+        slots = []
+        for a in ids:
+            s = self._slot_of.get(a)
+            if s is None:
+                s = self._new_slot()
+                self._slot_of[a] = s
+                self._ids.append(a)
+                self._read_cache = None
+            slots.append(s)
+        slots_key = tuple(slots)
+        layout = self._layouts.get(slots_key)
+        if layout is None:
+            if len(self._layouts) > 4096:
+                self._layouts.clear()
+            layout = _Layout(np.asarray(slots, dtype=np.intp), iu0, iu1)
+            self._layouts[slots_key] = layout
+        self._last_layout = (ids_key, layout)
+        return layout
+
+    def add_many(self, observation_keys: Sequence[Hashable], mean, std, agent_ids: Sequence[str] | None = None,
+                 steps: Sequence[int] | None = None) -> None:
+        """Add k observations of the same agents at once; the result equals k calls of :meth:`add` in order.
+
+        observation_keys: k hashable keys, distinct and not in the window. mean, std: [k, m, A] in
+        ``agent_ids`` order (as in :meth:`add`). steps: k ints (default: each key's last element). All k
+        samples are validated first (vectorised) and a ValueError, naming the sample and the agent, leaves the
+        window unchanged. Then the k x P pair distances are computed in one numpy pass and folded into the
+        running sums per pair with an exact batch sum (:func:`_exact_column_sums` + TwoSum), evictions are
+        subtracted the same way per layout, so the sums keep the compensated-summation bound of :meth:`add`
+        (equal to repeated ``add`` within a few eps of the window sum; tested to 1e-12). The window's final
+        content, ``n_added``, ``n_evicted``, agents and steps are exactly those of repeated ``add``: age
+        eviction against the newest step and the count rule commute with adding (both drop a smallest-(step,
+        arrival) prefix), so evicting once after the batch drops the same samples. One difference: a key
+        repeated inside the batch is rejected, even where repeated ``add`` would accept it because its first
+        copy was evicted in between (it is too old to stay either way).
+        """
+        keys = list(observation_keys)
+        k = len(keys)
+        if k == 0:
+            return
+        mu = _as_float_array(mean, "mean")
+        sd = _as_float_array(std, "std")
+        if mu.ndim != 3 or mu.shape[0] != k:
+            raise ValueError(f"mean has shape {mu.shape}; expected [{k} samples, n_agents, action_dim]")
+        if sd.shape != mu.shape:
+            raise ValueError(f"std shape {sd.shape} differs from mean shape {mu.shape} (expected [samples, "
+                             "n_agents, action_dim])")
+        if steps is not None:
+            if isinstance(steps, (str, bytes)) or len(steps) != k:
+                raise ValueError(f"steps must be a sequence of {k} ints (one per observation key)")
+        seen = set()
+        step_list = []
+        for i, key in enumerate(keys):
+            try:
+                hash(key)
+            except TypeError as exc:
+                raise ValueError(f"observation_key {key!r} (sample {i}) is not hashable") from exc
+            if key in self._keys:
+                raise ValueError(f"duplicate observation_key {key!r} (sample {i}): already in the window")
+            if key in seen:
+                raise ValueError(f"duplicate observation_key {key!r} (sample {i}): twice in this batch")
+            seen.add(key)
+            step = None if steps is None else steps[i]
+            if step is None:
+                last = key[-1] if isinstance(key, tuple) and key else None
+                if isinstance(last, (int, np.integer)) and not isinstance(last, bool):
+                    step = int(last)
+                else:
+                    raise ValueError(f"no step for observation_key {key!r} (sample {i}): pass steps=<ints> or "
+                                     "use keys whose last element is the int observation step")
+            elif isinstance(step, bool) or not isinstance(step, (int, np.integer)):
+                raise ValueError(f"step must be an int, got {step!r} (sample {i})")
+            step_list.append(int(step))
+        # the agent / shape / value checks of add, on the first sample's shape, values over all k
+        _, _, _, ids = self._validate(_FreshKey, mu[0], sd[0], agent_ids, 0, check_values=False)
+
+        def describe(idx):
+            return (f"in sample {idx[0]} (key {keys[idx[0]]!r}) for agent {ids[idx[1]]!r} (row {idx[1]}), "
+                    f"action dimension {idx[2]}")
+
+        _check_values(mu, "mean", False, describe)
+        _check_values(sd, "std", True, describe)
+        m = len(ids)
+        iu0, iu1 = self._triu_for(m)
+        with np.errstate(over="ignore", invalid="ignore"):
+            dists = _batch_pair_distances(mu, sd, iu0, iu1, self.metric, self.std_floor)
+        if not np.isfinite(dists).all():
+            i, p = (int(v) for v in np.argwhere(~np.isfinite(dists))[0])
+            raise ValueError(f"{self.metric} distance between agents {ids[iu0[p]]!r} and {ids[iu1[p]]!r} in "
+                             f"sample {i} (key {keys[i]!r}) is not finite (values too large for this metric)")
+        # --- from here on nothing can fail: mutate
+        if self._action_dim is None:
+            self._action_dim = mu.shape[2]
+        layout = self._layout_for(ids, iu0, iu1)
+        if m > 1:
+            self._accumulate_batch(layout.flat_for(self._cap), dists, +1)
+        self._slot_ref[layout.slots] += k
+        heap = self._heap
+        seq = self._seq
+        if not heap:  # as add: the first sample into an empty window sets last_step, then the maximum
+            self._last_step = step_list[0]
+        for i in range(k):
+            heapq.heappush(heap, (step_list[i], seq + i, keys[i], layout, dists[i]))
+        self._seq = seq + k
+        self._keys.update(keys)
+        self.n_added += k
+        newest = max(step_list)
+        if newest > self._last_step:
+            self._last_step = newest
+        self._evict_batch()
+
+    def _accumulate_batch(self, flat: np.ndarray, values: np.ndarray, sign: int) -> None:
+        """sum[flat] += sign * (column sums of values [g, P]), exact batch sum + TwoSum into sum/comp."""
+        total, err = _exact_column_sums(values)
+        x = total if sign > 0 else -total
+        s = self._sum.take(flat)
+        t = s + x
+        bp = t - s
+        self._sum[flat] = t
+        self._comp[flat] += ((s - (t - bp)) + (x - bp)) + (err if sign > 0 else -err)
+        if sign > 0:
+            self._count[flat] += values.shape[0]
+        else:
+            cnt = self._count[flat] - values.shape[0]
+            self._count[flat] = cnt
+            empty = flat[cnt == 0]
+            if empty.size:
+                self._sum[empty] = 0.0
+                self._comp[empty] = 0.0
+
+    def _evict_batch(self) -> None:
+        """The evictions of :meth:`_evict`, with the leaving samples subtracted per layout in one batch."""
+        heap = self._heap
+        gone = []
+        if self.max_age_steps is not None:
+            threshold = self._last_step - self.max_age_steps
+            while heap and heap[0][0] <= threshold:
+                gone.append(heapq.heappop(heap))
+        if self.max_samples is not None:
+            while len(heap) > self.max_samples:
+                gone.append(heapq.heappop(heap))
+        if not gone:
+            return
+        if len(gone) == 1:
+            _step, _seq, key, layout, dists = gone[0]
+            if dists.size:
+                self._accumulate(layout.flat_for(self._cap), dists, -1)
+            self._slot_ref[layout.slots] -= 1
+            self._keys.discard(key)
+            self.n_evicted += 1
+            return
+        groups: dict[int, tuple[_Layout, list]] = {}
+        for _step, _seq, key, layout, dists in gone:
+            self._keys.discard(key)
+            group = groups.get(id(layout))
+            if group is None:
+                groups[id(layout)] = (layout, [dists])
+            else:
+                group[1].append(dists)
+        for layout, rows in groups.values():
+            if rows[0].size:
+                self._accumulate_batch(layout.flat_for(self._cap), np.stack(rows), -1)
+            self._slot_ref[layout.slots] -= len(rows)
+        self.n_evicted += len(gone)
 
     def _new_slot(self) -> int:
         free = np.flatnonzero(~self._slot_live & (self._slot_ref == 0))

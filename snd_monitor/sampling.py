@@ -42,7 +42,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -81,10 +81,14 @@ class Sample:
         return self.key[0]
 
 
-@dataclass
 class _Pending:
-    step: int
-    rows: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    """An incomplete sample: its step and the rows {policy_id: (mean[A], std[A])} reported so far."""
+
+    __slots__ = ("step", "rows")
+
+    def __init__(self, step: int):
+        self.step = step
+        self.rows: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
 
 class SampleAssembler:
@@ -263,10 +267,6 @@ class SampleAssembler:
     def _place(self, policy_id: str, observed_agent_id: str, step: int, mu: np.ndarray,
                sd: np.ndarray) -> list[Sample]:
         """Join a value-checked entry (stream/reset, stale and duplicate rules, then store and complete)."""
-
-        def who() -> str:
-            return self._who(policy_id, observed_agent_id, step)
-
         key = (observed_agent_id, step)
         stream = (policy_id, observed_agent_id)
         reset_here = False
@@ -280,41 +280,49 @@ class SampleAssembler:
                 young = (self.newest_step is not None and self._episode_start is not None
                          and self.newest_step - self._episode_start <= self.max_pending_steps)
                 if young:
-                    raise self._reject("stale", f"{who()}: continues the episode before the reset at step "
-                                                f"{self._episode_start} (this stream has not reset yet)")
+                    raise self._reject("stale", f"{self._who(policy_id, observed_agent_id, step)}: continues the "
+                                                f"episode before the reset at step {self._episode_start} (this "
+                                                "stream has not reset yet)")
+        entry = None
         if not reset_here:
-            if self.newest_step is not None and step < self.newest_step - self.max_pending_steps:
-                raise self._reject("stale", f"{who()}: more than {self.max_pending_steps} steps behind the "
-                                            f"newest step {self.newest_step}")
+            newest = self.newest_step
+            if newest is not None and step < newest - self.max_pending_steps:
+                raise self._reject("stale", f"{self._who(policy_id, observed_agent_id, step)}: more than "
+                                            f"{self.max_pending_steps} steps behind the newest step {newest}")
             done = self._done.get(key)
             if done is not None:
+                who = self._who(policy_id, observed_agent_id, step)
                 if policy_id in done:
-                    raise self._reject("duplicate", f"{who()}: already reported (sample completed)")
-                raise self._reject("stale", f"{who()}: the sample already completed without this policy")
+                    raise self._reject("duplicate", f"{who}: already reported (sample completed)")
+                raise self._reject("stale", f"{who}: the sample already completed without this policy")
             entry = self._pending.get(key)
             if entry is not None and policy_id in entry.rows:
-                raise self._reject("duplicate", f"{who()}: already reported")
+                raise self._reject("duplicate", f"{self._who(policy_id, observed_agent_id, step)}: already "
+                                                "reported")
         # ---- accepted: mutate from here on
         if self.action_dim is None:
             self.action_dim = int(mu.size)
         if reset_here:
-            self._start_episode(step)
+            self._start_episode(step)  # (clears every pending sample)
         self._streams[stream] = (self.episode, step)
-        entry = self._pending.get(key)
         if entry is None:
             entry = self._pending[key] = _Pending(step)
-            self._by_step.setdefault(step, set()).add(key)
-        entry.rows[policy_id] = (mu, sd)
-        out: list[Sample] = []
-        if len(entry.rows) == len(self.team):
-            out.append(self._complete(key))
-        if self.newest_step is None or step > self.newest_step:
-            self.newest_step = step
+            keys = self._by_step.get(step)
+            if keys is None:
+                self._by_step[step] = {key}
+            else:
+                keys.add(key)
+        rows = entry.rows
+        rows[policy_id] = (mu, sd)
+        out = [self._complete(key)] if len(rows) == len(self.team) else []
+        newest = self.newest_step
+        if newest is None or step > newest:
+            self.newest_step = newest = step
             if self._episode_start is None:
                 self._episode_start = step
             self._expire_below(step - self.max_pending_steps)
-        if (self._old_streams and self._episode_start is not None
-                and self.newest_step - self._episode_start > self.max_pending_steps):
+        if self._old_streams and self._episode_start is not None \
+                and newest - self._episode_start > self.max_pending_steps:
             self._forget_old_streams()
         return out
 
@@ -349,8 +357,11 @@ class SampleAssembler:
     def _complete(self, key: tuple[str, int]) -> Sample:
         entry = self._pending.pop(key)
         self._unindex(key, entry.step)
-        mean = np.stack([entry.rows[p][0] for p in self.team])
-        std = np.stack([entry.rows[p][1] for p in self.team])
+        rows = entry.rows
+        n = len(self.team)
+        # one C call each (np.stack would add a Python-level expand_dims per row); same values, [n, A]
+        mean = np.concatenate([rows[p][0] for p in self.team]).reshape(n, -1)
+        std = np.concatenate([rows[p][1] for p in self.team]).reshape(n, -1)
         self._done[key] = frozenset(self.team)
         self._done_by_step.setdefault(entry.step, []).append(key)
         self.completed += 1

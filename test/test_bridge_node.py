@@ -149,3 +149,18 @@ def test_schedule_parser():
         with pytest.raises(ValueError):
             parse_schedule(bad)
     time.sleep(0)
+
+
+def test_config_file_starts_the_demo_team_bridge(tmp_path):
+    """config/sim_bridge.yaml is a valid parameter file: the bridge starts with it and waits for its team."""
+    require_workspace()
+    from ros_helpers import REPO
+
+    proc = Proc([executable("sim_bridge"), "--ros-args", "--params-file", REPO / "config" / "sim_bridge.yaml"],
+                log=tmp_path / "bridge.log")
+    try:
+        wait_for(lambda: "waiting for every agent" in proc.output(), 30, what="the bridge to start from the YAML")
+        assert "navigation: 4 agents" in proc.output()
+        assert proc.interrupt() in (0, -2, 130)
+    finally:
+        proc.stop()

@@ -38,5 +38,10 @@ def test_demo_runs_records_analyses_and_leaves_no_process(tmp_path):
     assert min(float(r["snd"]) for r in rows) < 0.05, "merging the goals did not take SND to ~0"
     for name in ("snd_over_steps.png", "distance_matrix.png", "contributions.png"):
         assert (out / "analysis" / name).stat().st_size > 10_000
+    import json
+
+    summary = json.loads((out / "analysis" / "summary.json").read_text())
+    live = summary["bags"][0]["live_comparison"]
+    assert live["compared"] >= 10 and live["max_abs_diff_snd"] <= 1e-9, live  # live /snd == recomputed from the bag
     assert "SND=" in run.stdout and str(out / "analysis" / "snd.csv") in run.stdout
     assert processes_mentioning(str(out)) == []

@@ -313,3 +313,133 @@ def test_numpy_integer_steps_and_keys():
     window.add(("a", np.int64(7)), *one)
     window.add("free-form key", *one, step=np.int32(8))
     assert window.first_step == 7 and window.last_step == 8 and isinstance(window.first_step, int)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# add_many: a batch equals repeated add
+
+
+def _batches(rng, total, max_batch):
+    start = 0
+    while start < total:
+        size = int(rng.integers(1, max_batch + 1))
+        yield start, min(total, start + size)
+        start += size
+
+
+@pytest.mark.parametrize("metric", ["wasserstein", "hellinger", "symmetric_kl", "mean_l2"])
+def test_add_many_equals_repeated_add_with_evictions_joins_and_leaves(metric):
+    """Random batches (1..40 samples) vs the same samples one by one: same content, counters, agents, steps,
+    matrix to 1e-12 relative; agents join (new ids in a batch) and leave (remove_agent between batches)."""
+    rng = np.random.default_rng(30)
+    pool = [f"r{i}" for i in range(7)]
+    one = DiversityWindow(metric, max_age_steps=25, max_samples=120)
+    many = DiversityWindow(metric, max_age_steps=25, max_samples=120)
+    current = list(pool[:4])
+    k0 = 0
+    worst = 0.0
+    for batch, (lo, hi) in enumerate(_batches(rng, 6_000, 40)):
+        if rng.random() < 0.05 and len(current) > 2:  # an agent leaves ...
+            gone = current.pop(int(rng.integers(len(current))))
+            one.remove_agent(gone)
+            many.remove_agent(gone)
+        if rng.random() < 0.08:  # ... or (re)joins with the next batch
+            newcomer = [a for a in pool if a not in current]
+            if newcomer:
+                current.append(newcomer[int(rng.integers(len(newcomer)))])
+        ids = [current[i] for i in rng.permutation(len(current))]
+        k = hi - lo
+        scale = 10.0 ** rng.uniform(-3, 3, size=(k, 1, 1))
+        mean = rng.normal(size=(k, len(ids), 3)) * scale
+        std = rng.uniform(0.01, 1.0, size=(k, len(ids), 3)) * scale
+        steps = [k0 // 6 - int(rng.integers(0, 30 if rng.random() < 0.1 else 3)) for k0 in range(lo, hi)]
+        keys = [("obs", j) for j in range(lo, hi)]
+        for j in range(k):
+            one.add(keys[j], mean[j], std[j], agent_ids=ids, step=steps[j])
+        many.add_many(keys, mean, std, agent_ids=ids, steps=steps)
+        k0 = hi
+        assert len(many) == len(one) and many.n_added == one.n_added and many.n_evicted == one.n_evicted
+        assert many.agent_ids == one.agent_ids
+        assert (many.first_step, many.last_step) == (one.first_step, one.last_step)
+        assert np.array_equal(many.pair_counts(), one.pair_counts())
+        assert sorted(e[2] for e in many._heap) == sorted(e[2] for e in one._heap)
+        if batch % 10 == 0:
+            worst = max(worst, _relative_error(many.matrix(), one.matrix()))
+    worst = max(worst, _relative_error(many.matrix(), one.matrix()))
+    assert one.n_evicted > 1000 and worst <= 1e-12, worst
+
+
+def test_add_many_keeps_the_compensated_bound_after_a_burst():
+    """The burst test of add, fed in batches of 64: still within 1e-9 of an exact recompute."""
+    rng = np.random.default_rng(21)
+    window = DiversityWindow(max_samples=200)
+    values = []
+    for lo in range(0, 3000, 64):
+        k = min(64, 3000 - lo)
+        size = np.where(np.arange(lo, lo + k) < 1000, 1e8, 1e-4)[:, None, None]
+        mean = rng.normal(size=(k, 2, 1)) * size
+        window.add_many([("o", j) for j in range(lo, lo + k)], mean, np.zeros((k, 2, 1)), steps=range(lo, lo + k))
+        values.extend(np.abs(mean[:, 0, 0] - mean[:, 1, 0]).tolist())
+    fresh = math.fsum(values[-200:]) / 200
+    assert window.matrix()[0, 1] == pytest.approx(fresh, rel=1e-9)
+
+
+def test_add_many_equals_behavioral_distance_matrix_after_1e5_samples():
+    rng = np.random.default_rng(20)
+    n, total = 5, 100_000
+    scale = 10.0 ** rng.uniform(-3.0, 3.0, size=total)
+    means = rng.normal(size=(total, n, 2)) * scale[:, None, None]
+    stds = rng.uniform(0.0, 1.0, size=(total, n, 2)) * scale[:, None, None]
+    step_of = np.arange(total) // n - rng.integers(0, 4, size=total)
+    window = DiversityWindow(max_age_steps=60, max_samples=250)
+    model = RetainedModel(max_age_steps=60, max_samples=250)
+    for lo, hi in _batches(rng, total, 50):
+        window.add_many([("obs", k) for k in range(lo, hi)], means[lo:hi], stds[lo:hi],
+                        steps=[int(s) for s in step_of[lo:hi]])
+        for k in range(lo, hi):
+            model.add(int(step_of[k]), k)
+    kept = np.array(model.payloads())
+    assert len(window) == kept.size
+    assert _relative_error(window.matrix(), behavioral_distance_matrix(means[kept], stds[kept])) <= 1e-9
+
+
+def test_bad_add_many_names_sample_and_agent_and_leaves_the_window_unchanged():
+    window = DiversityWindow(max_age_steps=10)
+    ids = ["alice", "bob", "carol"]
+    window.add(("alice", 0), np.zeros((3, 2)), np.ones((3, 2)), agent_ids=ids)
+    snapshot = _state(window)
+    good_mean, good_std = np.zeros((4, 3, 2)), np.ones((4, 3, 2))
+    keys = [("bob", 1), ("carol", 1), ("alice", 2), ("bob", 2)]
+
+    def bad(mean=good_mean, std=good_std, agent_ids=ids, keys=keys, steps=None, pattern=""):
+        with pytest.raises(ValueError, match=pattern):
+            window.add_many(keys, mean, std, agent_ids=agent_ids, steps=steps)
+        assert _state(window) == snapshot
+
+    nan_mean = good_mean.copy()
+    nan_mean[2, 1, 0] = np.nan
+    bad(mean=nan_mean, pattern=r"mean has a non-finite value \(nan\) in sample 2 \(key \('alice', 2\)\) for "
+                               r"agent 'bob' \(row 1\), action dimension 0")
+    neg_std = good_std.copy()
+    neg_std[3, 0, 1] = -1.0
+    bad(std=neg_std, agent_ids=["alice", "dave", "carol"], pattern="negative standard deviation .* for agent "
+                                                                   "'alice'")
+    bad(keys=[("bob", 1), ("alice", 0), ("x", 3), ("y", 3)], pattern=r"duplicate observation_key \('alice', 0\)")
+    bad(keys=[("bob", 1), ("bob", 1), ("x", 3), ("y", 3)], pattern="twice in this batch")
+    bad(keys=[("bob", 1), "no-step", ("x", 3), ("y", 3)], pattern="no step for observation_key 'no-step'")
+    bad(steps=[1, 2, 2.5, 3], pattern="step must be an int")
+    bad(steps=[1, 2], pattern="steps must be a sequence of 4 ints")
+    bad(mean=np.zeros((3, 3, 2)), std=np.ones((3, 3, 2)), pattern=r"expected \[4 samples")
+    bad(std=np.ones((4, 3, 1)), pattern="std shape")
+    bad(mean=np.zeros((4, 2, 2)), std=np.ones((4, 2, 2)), pattern="mean has 2 agent rows .* 3 agent ids")
+    bad(mean=np.zeros((4, 3, 3)), std=np.ones((4, 3, 3)), pattern=r"action axis \(axis 1\) has length 3")
+    bad(agent_ids=["alice", "bob", "alice"], pattern="appears twice")
+    huge = good_mean.copy()
+    huge[1, 2, 0] = 1e300
+    w_kl = DiversityWindow(metric="symmetric_kl")
+    with pytest.raises(ValueError, match="distance between agents 'alice' and 'carol' in sample 1"):
+        w_kl.add_many(keys, huge, np.zeros((4, 3, 2)), agent_ids=ids)
+    assert len(w_kl) == 0 and w_kl.agent_ids == []
+    window.add_many(keys, good_mean, good_std, agent_ids=ids)
+    window.add_many([], np.zeros((0, 3, 2)), np.zeros((0, 3, 2)))  # an empty batch is a no-op
+    assert len(window) == 5 and window.n_added == 5

@@ -20,7 +20,7 @@ def test_launch_file_compiles_and_starts_policy_nodes_and_the_monitor():
     assert "generate_launch_description" in names
     executables = {n.value.value for n in ast.walk(tree) if isinstance(n, ast.keyword) and n.arg == "executable"
                    and isinstance(n.value, ast.Constant)}
-    assert executables == {"policy_node", "monitor"}
+    assert executables == {"policy_node", "monitor", "sim_bridge"}
 
 
 @pytest.mark.ros

@@ -1,0 +1,15 @@
+# Parameters of the pymunk sim_bridge (what `demo` runs by default).
+# Use with: sim_bridge --ros-args --params-file config/sim_bridge.yaml
+/**:
+  ros__parameters:
+    scenario: navigation                     # navigation | joint_passage_size | joint_passage | wind_flocking | rowing
+    scenario_args: "{n_agents: 4, max_steps: 100000}"   # YAML mapping of scenario kwargs
+    seed: 0
+    mode: lockstep                           # lockstep: wait for every action of step t; realtime: fixed rate, hold
+    rate: 20.0                               # Hz: step-rate cap (lockstep) or fixed rate (realtime)
+    action_timeout: 0.5                      # s: lockstep wait before holding a silent robot's last action
+    obs_noise: 0.0                           # uniform +-delta added to every observation element
+    disturbance_schedule: "0:goal_spread=1.0; 420:goal_spread=0.0; 840:goal_spread=1.0"
+    max_total_steps: 0                       # 0 = run until stopped
+    min_observation_subscribers: 1
+    frame_id: world
