@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ORDER = ["bench_diversity", "bench_sim", "bench_monitor", "bench_analyze"]
+ORDER = ["bench_diversity", "bench_sim", "bench_bridge", "bench_monitor", "bench_analyze"]
 
 
 def main() -> int:

@@ -271,6 +271,8 @@ class SimBridgeNode:
             return
         self.actions[index] = data
         self.pending.discard(agent)
+        if self.mode == "lockstep" and not self.pending:
+            self._on_timer()  # the last action of step t is in: step now rather than at the next timer tick
 
     def _team_present(self) -> bool:
         """Every observation publisher has >= min_observation_subscribers matched readers and every action

@@ -45,6 +45,7 @@ from snd_monitor.bag import (
     BagReader,
     CdrError,
     decode_policy_evaluation,
+    decode_policy_evaluation_columns,
 )
 from snd_monitor.diversity import HSE_CLUSTERINGS, SYMMETRIC_METRICS, DiversityWindow
 from snd_monitor.sampling import Rejected, SampleAssembler
@@ -249,14 +250,45 @@ def read_bag(path: str | Path, config: Config, label: str | None = None, progres
         bar = _Progress(reader.message_count, reader.label, progress)
         samples = result.samples
         time_step = []
+        problems: list[tuple[int, str]] = []  # (message number, text): PolicyEvaluations may be decoded later
+        # all PolicyEvaluation topics on the fast decoder: gather the payloads, decode them in columns and join
+        # them after the loop (_join_deferred); the assembler sees only them, so the order is unchanged
+        deferred: list[tuple[int, str, int, bytes]] | None = [] if all(fast.values()) else None
+
+        def feed(policy_id, dists, t_ns):
+            """The per-entry join of one decoded PolicyEvaluation (in bag order)."""
+            counts["policy_evaluations"] += 1
+            if policy_id not in assembler.team:
+                team = sorted({*assembler.team, policy_id}, key=natural_key)
+                samples.extend(TimedSample(s, t_ns) for s in assembler.set_team(team))
+            for observed, step, mean, std in dists:
+                counts["distributions"] += 1
+                try:
+                    done = assembler.add(policy_id, observed, step, mean, std)
+                except Rejected:
+                    continue
+                if done:
+                    for s in done:
+                        samples.append(TimedSample(s, t_ns))
+                    time_step.append((t_ns, s.episode, s.step))
+
+        def undecodable(number, topic, t_ns, err):
+            malformed[topic] += 1
+            if malformed[topic] <= 3:
+                problems.append((number, f"{topic}: undecodable message at t={t_ns} ns "
+                                         f"({type(err).__name__}: {err}); skipped"))
+
         try:
-            for topic, t_ns, raw in reader.messages(sorted(want)):
+            for number, (topic, t_ns, raw) in enumerate(reader.messages(sorted(want))):
                 bar.tick()
                 per_topic[topic] += 1
                 if result.start_ns is None or t_ns < result.start_ns:
                     result.start_ns = t_ns
                 msgtype = reader.topics[topic].msgtype
                 if msgtype == POLICY_EVALUATION:
+                    if deferred is not None:
+                        deferred.append((number, topic, t_ns, raw))
+                        continue
                     try:
                         if fast[topic]:
                             policy_id, dists = decode_policy_evaluation(raw)
@@ -266,25 +298,9 @@ def read_bag(path: str | Path, config: Config, label: str | None = None, progres
                             dists = [(d.observed_agent_id, int(d.observation_step), d.mean, d.std)
                                      for d in msg.distributions]
                     except (CdrError, Exception) as err:  # rosbags raises assorted errors on bad bytes
-                        malformed[topic] += 1
-                        if malformed[topic] <= 3:
-                            result.problems.append(f"{topic}: undecodable message at t={t_ns} ns "
-                                                   f"({type(err).__name__}: {err}); skipped")
+                        undecodable(number, topic, t_ns, err)
                         continue
-                    counts["policy_evaluations"] += 1
-                    if policy_id not in assembler.team:
-                        team = sorted({*assembler.team, policy_id}, key=natural_key)
-                        samples.extend(TimedSample(s, t_ns) for s in assembler.set_team(team))
-                    for observed, step, mean, std in dists:
-                        counts["distributions"] += 1
-                        try:
-                            done = assembler.add(policy_id, observed, step, mean, std)
-                        except Rejected:
-                            continue
-                        if done:
-                            for s in done:
-                                samples.append(TimedSample(s, t_ns))
-                            time_step.append((t_ns, s.episode, s.step))
+                    feed(policy_id, dists, t_ns)
                 elif msgtype == OBSERVATION:
                     try:
                         msg = reader.deserialize(raw, msgtype)
@@ -293,14 +309,15 @@ def read_bag(path: str | Path, config: Config, label: str | None = None, progres
                     except Exception as err:
                         malformed[topic] += 1
                         if malformed[topic] <= 3:
-                            result.problems.append(f"{topic}: undecodable Observation at t={t_ns} ns ({err})")
+                            problems.append((number, f"{topic}: undecodable Observation at t={t_ns} ns ({err})"))
                 elif msgtype == SYSTEM_DIVERSITY:
                     try:
                         msg = reader.deserialize(raw, msgtype)
                         result.live.append(_live_dict(topic, t_ns, msg))
                     except Exception as err:
                         malformed[topic] += 1
-                        result.problems.append(f"{topic}: undecodable SystemDiversity at t={t_ns} ns ({err})")
+                        problems.append((number, f"{topic}: undecodable SystemDiversity at t={t_ns} ns "
+                                                 f"({err})"))
                 else:
                     try:
                         msg = reader.deserialize(raw, msgtype)
@@ -317,6 +334,9 @@ def read_bag(path: str | Path, config: Config, label: str | None = None, progres
                     result.disturbances.append({"topic": topic, "t_ns": int(t_ns), "value": value})
         finally:
             bar.close()
+        if deferred:
+            _join_deferred(deferred, assembler, feed, undecodable, counts, samples, time_step)
+        result.problems.extend(text for _number, text in sorted(problems, key=lambda item: item[0]))
         if central:
             samples.extend(_central_samples(assembler, policies, observations, counts, result.problems))
             time_step = [(ts.t_ns, ts.sample.episode, ts.sample.step) for ts in samples]
@@ -349,6 +369,57 @@ def read_bag(path: str | Path, config: Config, label: str | None = None, progres
                         f"observation) could be assembled; rejected: {c['rejected'] or 'none'}, "
                         f"incomplete: {c['incomplete_expired'] + c['incomplete_pending_at_end']}")
     return result
+
+
+def _join_deferred(deferred, assembler: SampleAssembler, feed, undecodable, counts: Counter, samples: list,
+                   time_step: list) -> None:
+    """Decode the gathered PolicyEvaluation payloads in columns and join them, exactly as the per-entry path.
+
+    ``deferred``: (message number, topic, t_ns, raw) in bag order. When every decodable message comes from a
+    team policy and :meth:`SampleAssembler.add_clean` accepts the whole stream as clean, the samples come from
+    its vectorised join (proven and tested equal to ``add`` entry by entry); otherwise, or when the payloads do
+    not decode to one action dimension, every message goes through ``feed`` (the per-entry path) in bag order.
+    Undecodable messages are reported through ``undecodable`` either way.
+    """
+    columns = decode_policy_evaluation_columns([raw for _n, _topic, _t, raw in deferred])
+    if columns is None:  # mixed action dimensions: message by message, the original way
+        for number, topic, t_ns, raw in deferred:
+            try:
+                policy_id, dists = decode_policy_evaluation(raw)
+            except CdrError as err:
+                undecodable(number, topic, t_ns, err)
+                continue
+            feed(policy_id, dists, t_ns)
+        return
+    for i, err in sorted(columns.errors.items()):
+        number, topic, t_ns, _raw = deferred[i]
+        undecodable(number, topic, t_ns, err)
+    decoded = [i for i, a in enumerate(columns.agent_ids) if a is not None]
+    offsets = columns.offsets
+    policy_ids = sorted({columns.agent_ids[i] for i in decoded})
+    if decoded and set(policy_ids) <= set(assembler.team):
+        per_message = np.zeros(len(deferred), dtype=np.int64)
+        position = {p: k for k, p in enumerate(policy_ids)}
+        per_message[decoded] = [position[columns.agent_ids[i]] for i in decoded]
+        policy_index = np.repeat(per_message, np.diff(offsets))
+        joined = assembler.add_clean(policy_ids, columns.names, policy_index, columns.observed_index,
+                                     columns.steps, columns.mean, columns.std)
+        if joined is not None:
+            completes, done = joined
+            counts["policy_evaluations"] += len(decoded)
+            counts["distributions"] += int(offsets[-1])
+            message_of = np.searchsorted(offsets, completes, side="right") - 1
+            for s, i in zip(done, message_of.tolist(), strict=True):
+                t_ns = deferred[i][2]
+                samples.append(TimedSample(s, t_ns))
+                time_step.append((t_ns, s.episode, s.step))
+            return
+    names = columns.names
+    for i in decoded:
+        lo, hi = int(offsets[i]), int(offsets[i + 1])
+        observed = [names[k] for k in columns.observed_index[lo:hi].tolist()]
+        dists = zip(observed, columns.steps[lo:hi].tolist(), columns.mean[lo:hi], columns.std[lo:hi], strict=True)
+        feed(columns.agent_ids[i], dists, deferred[i][2])
 
 
 def _live_dict(topic: str, t_ns: int, msg) -> dict:
@@ -431,6 +502,19 @@ def _episodes(samples: Sequence[TimedSample]) -> dict[int, list[TimedSample]]:
     return dict(sorted(out.items()))
 
 
+def _add_chunk(window: DiversityWindow, items: Sequence[TimedSample], lo: int, hi: int) -> None:
+    """``window.add`` of items[lo:hi] in order, as one ``add_many`` per run of samples with the same agents."""
+    while lo < hi:
+        ids = items[lo].sample.agent_ids
+        run = lo + 1
+        while run < hi and items[run].sample.agent_ids == ids:
+            run += 1
+        chunk = [ts.sample for ts in items[lo:run]]
+        window.add_many([s.key for s in chunk], np.stack([s.mean for s in chunk]), np.stack([s.std for s in chunk]),
+                        ids, [s.step for s in chunk])
+        lo = run
+
+
 def compute_windows(samples: Sequence[TimedSample], config: Config, start_ns: int | None = None) -> list[WindowRow]:
     """Sliding windows of ``config.window`` steps every ``config.stride`` steps (module docstring)."""
     rows: list[WindowRow] = []
@@ -441,17 +525,16 @@ def compute_windows(samples: Sequence[TimedSample], config: Config, start_ns: in
         ends = list(range(s0, s_last + 1, config.stride))
         if ends[-1] < s_last:
             ends.append(s_last)
+        item_steps = np.fromiter((ts.sample.step for ts in items), dtype=np.int64, count=len(items))
+        stops = np.searchsorted(item_steps, ends, side="right").tolist()  # items are sorted by step
         i = 0
-        for end in ends:
-            added = 0
-            last_t = None
-            while i < len(items) and items[i].sample.step <= end:
-                s = items[i].sample
-                window.add(s.key, s.mean, s.std, s.agent_ids, s.step)
-                last_t = items[i].t_ns
-                i += 1
-                added += 1
-            if not added or len(window) == 0:
+        for end, stop in zip(ends, stops, strict=True):
+            if stop == i:
+                continue
+            _add_chunk(window, items, i, stop)
+            last_t = items[stop - 1].t_ns
+            i = stop
+            if len(window) == 0:
                 continue
             names, matrix, snd_v, hse_v, contrib = _window_values(window, config.hse_clustering)
             rows.append(WindowRow(first_step=int(window.first_step), last_step=int(window.last_step), snd=snd_v,

@@ -680,6 +680,179 @@ def decode_policy_evaluation(raw: bytes | memoryview) -> tuple[str, list[tuple[s
     return agent_id, dists
 
 
+def _evaluation_layout(buf: bytes):
+    """Where a (decodable) PolicyEvaluation payload keeps its fields, walking exactly as
+    :func:`decode_policy_evaluation` does: (structural byte indices, agent_id, observed ids, step offsets,
+    mean offsets, mean lengths, std offsets, std lengths). *Structural* bytes are the ones that decide the
+    decoder's path and its strings: byte 1 (endianness), every length/count field and the id strings' bytes.
+    Two payloads of equal size with equal structural bytes decode to the same ids at the same offsets."""
+    base = 4
+    structural = [range(1, 2), range(12, 16)]
+    (_sec, _nsec, n) = _HEADER.unpack_from(buf, base)
+    pos = 12 + n
+    pos += -pos & 3
+    (n,) = _U32.unpack_from(buf, base + pos)
+    start = base + pos + 4
+    structural += [range(base + pos, start), range(start, start + n - 1)]
+    agent_id = buf[start:start + n - 1].decode()
+    pos += 4 + n
+    pos += -pos & 3
+    (count,) = _U32.unpack_from(buf, base + pos)
+    structural.append(range(base + pos, base + pos + 4))
+    pos += 4
+    observed, step_off, mean_off, mean_len, std_off, std_len = [], [], [], [], [], []
+    for _ in range(count):
+        pos += -pos & 3
+        (n,) = _U32.unpack_from(buf, base + pos)
+        start = base + pos + 4
+        structural += [range(base + pos, start), range(start, start + n - 1)]
+        observed.append(buf[start:start + n - 1].decode())
+        pos += 4 + n
+        pos += -pos & 7
+        step_off.append(base + pos)
+        pos += 8
+        (n,) = _U32.unpack_from(buf, base + pos)
+        structural.append(range(base + pos, base + pos + 4))
+        pos += 4
+        mean_off.append(base + pos)
+        mean_len.append(n)
+        pos += 4 * n
+        (m,) = _U32.unpack_from(buf, base + pos)
+        structural.append(range(base + pos, base + pos + 4))
+        pos += 4
+        std_off.append(base + pos)
+        std_len.append(m)
+        pos += 4 * m
+    cols = np.fromiter((i for r in structural for i in r), dtype=np.intp)
+    return cols, agent_id, observed, step_off, mean_off, mean_len, std_off, std_len
+
+
+@dataclass
+class PolicyEvaluationColumns:
+    """Many PolicyEvaluation payloads decoded into columns; entries of message i are
+    ``offsets[i]:offsets[i + 1]`` (none for an undecodable message, whose error is in ``errors``).
+
+    agent_ids [M] (None where undecodable); names: the observed ids; observed_index [E] into names;
+    steps [E] uint64; mean, std [E, A] float32 (every entry of every decodable message has A values in both).
+    """
+
+    agent_ids: list
+    errors: dict
+    offsets: np.ndarray
+    names: list
+    observed_index: np.ndarray
+    steps: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+
+
+#: A group of same-size payloads tries at most this many templates; the rest are decoded one by one.
+_MAX_TEMPLATES = 32
+
+
+def decode_policy_evaluation_columns(raws: Sequence[bytes]) -> PolicyEvaluationColumns | None:
+    """:func:`decode_policy_evaluation` of every payload in ``raws``, as columns (same values; tested).
+
+    Payloads are grouped by size; in a group, a template payload is decoded and every payload whose structural
+    bytes (see :func:`_evaluation_layout`) equal the template's is read at the template's offsets in one numpy
+    gather over the whole group (same path through the decoder, hence the same ids, steps and floats); the
+    others try the next template or are decoded one by one. Returns None when the decodable entries do not all
+    carry mean and std of one common length A (then decode message by message).
+    """
+    n_msgs = len(raws)
+    counts = np.zeros(n_msgs, dtype=np.int64)
+    agent_ids: list = [None] * n_msgs
+    errors: dict[int, CdrError] = {}
+    names: dict[str, int] = {}
+    blocks = []  # (message indices [G], group bytes [G, size], layout)
+    singles = {}  # message index -> entries from decode_policy_evaluation
+    action_dim = None
+    by_size: dict[int, list[int]] = {}
+    for i, raw in enumerate(raws):
+        by_size.setdefault(len(raw), []).append(i)
+    for size, members in by_size.items():
+        if len(members) < 4:  # not worth a template
+            singles.update(dict.fromkeys(members))
+            continue
+        rest = np.asarray(members, dtype=np.intp)
+        arr = np.frombuffer(b"".join(bytes(raws[i]) for i in members), dtype=np.uint8).reshape(len(members), size)
+        rows = np.arange(len(members))
+        for _ in range(_MAX_TEMPLATES):
+            if not rows.size:
+                break
+            template = bytes(raws[rest[rows[0]]])
+            try:
+                decode_policy_evaluation(template)
+            except CdrError:
+                singles[int(rest[rows[0]])] = None
+                rows = rows[1:]
+                continue
+            layout = _evaluation_layout(template)
+            cols = layout[0]
+            tmpl = arr[rows[0], cols]
+            match = (arr[rows[:, None], cols] == tmpl).all(axis=1)
+            lengths = set(layout[5]) | set(layout[7])
+            if layout[2] and (len(lengths) != 1 or (action_dim is not None and lengths != {action_dim})):
+                return None
+            if layout[2]:
+                action_dim = next(iter(lengths))
+            blocks.append((rest[rows[match]], arr[rows[match]], layout))
+            rows = rows[~match]
+        for r in rows.tolist():
+            singles[int(rest[r])] = None
+    for i in singles:
+        try:
+            agent_id, entries = decode_policy_evaluation(raws[i])
+        except CdrError as err:
+            errors[i] = err
+            continue
+        for _o, _s, mean, std in entries:
+            if mean.size != std.size or (action_dim is not None and mean.size != action_dim):
+                return None
+            action_dim = mean.size
+        agent_ids[i] = agent_id
+        counts[i] = len(entries)
+        singles[i] = entries
+    if action_dim is None:
+        action_dim = 1
+    for idx, _arr, layout in blocks:
+        counts[idx] = len(layout[2])
+        agent_id = layout[1]
+        for i in idx.tolist():
+            agent_ids[i] = agent_id
+    offsets = np.zeros(n_msgs + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    total = int(offsets[-1])
+    steps = np.empty(total, dtype=np.uint64)
+    mean = np.empty((total, action_dim), dtype=np.float32)
+    std = np.empty((total, action_dim), dtype=np.float32)
+    observed_index = np.empty(total, dtype=np.int64)
+    for idx, arr, layout in blocks:
+        _cols, _agent, observed, step_off, mean_off, _ml, std_off, _sl = layout
+        m = len(observed)
+        if not m:
+            continue
+        where = offsets[idx][:, None] + np.arange(m)  # [G, m] entry positions
+        step_cols = (np.asarray(step_off)[:, None] + np.arange(8)).reshape(-1)
+        steps[where] = arr[:, step_cols].copy().view("<u8")
+        value_cols = np.arange(4 * action_dim)
+        mean[where] = arr[:, (np.asarray(mean_off)[:, None] + value_cols).reshape(-1)].copy().view(
+            "<f4").reshape(len(idx), m, action_dim)
+        std[where] = arr[:, (np.asarray(std_off)[:, None] + value_cols).reshape(-1)].copy().view(
+            "<f4").reshape(len(idx), m, action_dim)
+        observed_index[where] = np.array([names.setdefault(o, len(names)) for o in observed], dtype=np.int64)
+    for i, entries in singles.items():
+        if entries is None:
+            continue
+        lo = int(offsets[i])
+        for j, (o, step, mu, sd) in enumerate(entries):
+            steps[lo + j] = step
+            mean[lo + j] = mu
+            std[lo + j] = sd
+            observed_index[lo + j] = names.setdefault(o, len(names))
+    return PolicyEvaluationColumns(agent_ids, errors, offsets, list(names), observed_index, steps, mean, std)
+
+
 # --------------------------------------------------------------------------------------------------------------
 # writing
 

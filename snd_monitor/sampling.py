@@ -326,6 +326,107 @@ class SampleAssembler:
             self._forget_old_streams()
         return out
 
+    def add_clean(self, policy_ids: Sequence[str], observed_ids: Sequence[str], policy_index, observed_index,
+                  steps, mean, std) -> tuple[np.ndarray, list[Sample]] | None:
+        """Join a whole clean recording at once (vectorised); None, state untouched, when it is not clean.
+
+        Entry e (arrival order) is policy ``policy_ids[policy_index[e]]`` on ``observed_ids[observed_index[e]]``
+        at ``steps[e]`` with ``mean[e]``, ``std[e]`` ([E, A]). Returns (entry index that completed each sample
+        [K], samples in completion order). *Clean* means that :meth:`add` of every entry in order, on this
+        fresh assembler, would reject nothing, expire nothing, see no reset and leave nothing pending:
+
+        * the assembler is fresh (nothing pending or completed, no stream state, no newest step);
+        * every policy is on the team, every observed id observable, steps are ints >= 0, A matches, values
+          finite and std >= 0 (so no ``malformed``/``unknown_*``/``non_finite``/``negative_std``/
+          ``action_dim_mismatch``);
+        * every key (observed, step) gets exactly one entry from each team policy (no ``duplicate``, nothing
+          pending at the end, no sample completing without a policy);
+        * a key's step is >= (largest step among entries up to its completing entry) - ``max_pending_steps``:
+          none of its entries is ``stale`` and it cannot expire while pending (the horizon only moves up);
+        * no (policy, observed) stream steps back by more than ``reset_jump`` (no reset).
+
+        Under these conditions :meth:`add` completes key k exactly at its last entry, with rows in team order,
+        so the samples, their order, every counter and the internal state (newest step, stream state,
+        completed keys inside the horizon) are the ones repeated :meth:`add` would leave (tested against it).
+        """
+        if self.newest_step is not None or self._pending or self._done or self._streams or not self.team:
+            return None
+        pidx = np.asarray(policy_index)
+        oidx = np.asarray(observed_index)
+        st = np.asarray(steps)
+        mu = np.asarray(mean)
+        sd = np.asarray(std)
+        n_entries = st.shape[0] if st.ndim == 1 else -1
+        if (n_entries < 1 or pidx.shape != st.shape or oidx.shape != st.shape or mu.ndim != 2
+                or mu.shape[0] != n_entries or sd.shape != mu.shape or mu.shape[1] == 0
+                or not all(a.dtype.kind in "iu" for a in (pidx, oidx, st))):
+            return None
+        action_dim = mu.shape[1]
+        if self.action_dim is not None and action_dim != self.action_dim:
+            return None
+        team = self.team
+        n = len(team)
+        position = {p: i for i, p in enumerate(team)}
+        team_pos = np.array([position.get(p, -1) for p in policy_ids], dtype=np.int64)
+        if not all(isinstance(o, str) and o in self.observable for o in observed_ids):
+            return None
+        if (pidx.min() < 0 or pidx.max() >= len(policy_ids) or oidx.min() < 0 or oidx.max() >= len(observed_ids)
+                or st.min() < 0 or int(st.max()) >= (1 << 62) // max(1, len(observed_ids))):
+            return None
+        tp = team_pos[pidx]
+        if tp.min() < 0:
+            return None
+        if not (np.isfinite(mu).all() and np.isfinite(sd).all()) or (sd < 0).any():
+            return None
+        st = st.astype(np.int64)
+        oidx = oidx.astype(np.int64)
+        n_obs = len(observed_ids)
+        key_code, kid = np.unique(st * n_obs + oidx, return_inverse=True)
+        n_keys = key_code.size
+        if n_keys * n != n_entries or (np.bincount(kid, minlength=n_keys) != n).any():
+            return None
+        by_key = np.argsort(kid, kind="stable")  # entries of each key together, in arrival order
+        table = np.empty((n_keys, n), dtype=np.int64)
+        table[kid[by_key], tp[by_key]] = by_key
+        if np.unique(kid * n + tp).size != n_entries:  # a policy twice on one key
+            return None
+        completes = by_key.reshape(n_keys, n)[:, -1]
+        key_step = st[completes]
+        horizon = np.maximum.accumulate(st)
+        if (key_step < horizon[completes] - self.max_pending_steps).any():
+            return None
+        stream_code = tp * n_obs + oidx
+        by_stream = np.argsort(stream_code, kind="stable")
+        same = stream_code[by_stream[1:]] == stream_code[by_stream[:-1]]
+        if (st[by_stream[1:]][same] + self.reset_jump < st[by_stream[:-1]][same]).any():
+            return None
+        # ---- clean: build the samples and the state repeated add() would leave
+        order = np.argsort(completes, kind="stable")
+        completes = completes[order]
+        table = table[order]
+        mean_all = mu.astype(np.float64)[table]
+        std_all = sd.astype(np.float64)[table]
+        key_obs = oidx[completes].tolist()
+        key_steps = st[completes].tolist()
+        episode = self.episode
+        samples = [Sample((observed_ids[o], s), s, team, mean_all[k], std_all[k], episode)
+                   for k, (o, s) in enumerate(zip(key_obs, key_steps, strict=True))]
+        self.action_dim = action_dim
+        self.completed += n_keys
+        newest = int(horizon[-1])
+        self.newest_step = newest
+        self._episode_start = int(st[0])
+        last_of_stream = by_stream[np.append(~same, True)]
+        for e in last_of_stream.tolist():
+            self._streams[(team[int(tp[e])], observed_ids[int(oidx[e])])] = (episode, int(st[e]))
+        members = frozenset(team)
+        cutoff = newest - self.max_pending_steps
+        for sample in samples:
+            if sample.step >= cutoff:
+                self._done[sample.key] = members
+                self._done_by_step.setdefault(sample.step, []).append(sample.key)
+        return completes, samples
+
     @staticmethod
     def _who(policy_id, observed_agent_id, step) -> str:
         return f"policy {policy_id!r} on {observed_agent_id!r} step {step!r}"

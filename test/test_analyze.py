@@ -243,3 +243,43 @@ def test_analysis_modules_do_not_import_rclpy():
             "print(any(m == 'rclpy' or m.startswith('rclpy.') for m in sys.modules))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and res.stdout.strip() == "False", res.stdout + res.stderr
+
+
+def _outputs(dest: Path) -> dict:
+    return {name: (dest / name).read_bytes() for name in ("snd.csv", "summary.json", "live_vs_recomputed.csv")}
+
+
+def test_vectorised_join_gives_the_outputs_of_the_per_entry_path(bags, tmp_path, monkeypatch):
+    """A clean bag (vectorised column decode + SampleAssembler.add_clean) and the fixture bag with a NaN entry
+    and an undecodable message (add_clean declines): snd.csv, summary.json and live_vs_recomputed.csv are
+    byte-identical to the per-entry join on the columns and to the message-by-message decode."""
+    from snd_monitor import analyze
+    from snd_monitor.sampling import SampleAssembler
+
+    clean = tmp_path / "clean"
+    write_team_bag(clean, "mcap", n_agents=4, steps=230, with_snd=True, wind_at=120, window=W, stride=S)
+    used = []
+    original = SampleAssembler.add_clean
+
+    def spy(self, *args):
+        got = original(self, *args)
+        used.append(got is not None)
+        return got
+
+    results = {}
+    for name, path in (("clean", clean), ("faults", bags[1]["mcap"][0])):
+        for mode in ("vectorised", "per_entry", "per_message"):
+            with monkeypatch.context() as m:
+                m.setattr(SampleAssembler, "add_clean", spy)
+                if mode == "per_entry":
+                    m.setattr(SampleAssembler, "add_clean", lambda self, *args: None)
+                if mode == "per_message":
+                    m.setattr(analyze, "decode_policy_evaluation_columns", lambda raws: None)
+                dest = tmp_path / f"{name}_{mode}"
+                assert _run([path, "--out", dest, "--window", W, "--stride", S]) == 0
+                results[name, mode] = _outputs(dest)
+    assert used == [True, False]  # the clean bag took the vectorised join, the faulty one fell back
+    for name in ("clean", "faults"):
+        assert results[name, "vectorised"] == results[name, "per_entry"] == results[name, "per_message"]
+    summary = json.loads(results["faults", "vectorised"]["summary.json"])["bags"][0]
+    assert summary["counts"]["rejected"] and summary["problems"]  # the faults were seen, not skipped

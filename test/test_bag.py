@@ -22,6 +22,7 @@ from snd_monitor.bag import (  # noqa: E402
     BagWriter,
     CdrError,
     decode_policy_evaluation,
+    decode_policy_evaluation_columns,
     qos_profile,
     shipped_msg_definitions,
     snd_typestore,
@@ -117,6 +118,46 @@ def test_fast_decoder_rejects_malformed_bytes():
     huge[-44:-40] = (10**6).to_bytes(4, "little")  # a count far beyond the payload
     with pytest.raises(CdrError):
         decode_policy_evaluation(bytes(huge))
+
+
+def test_column_decoder_equals_the_per_message_decoder():
+    """Templated groups (same size, same ids), same-size payloads with other ids or a corrupted length field,
+    undecodable and short groups: every message's columns equal decode_policy_evaluation (or its error)."""
+    ts = snd_typestore()
+    rng = np.random.default_rng(4)
+    raws = []
+    for k in range(300):
+        agent = f"agent_{k % 3}"  # three same-size agents: three templates in one size group
+        observed = ["agent_0", "agent_1", "agent_2"] if k % 7 else ["agent_2", "agent_0", "agent_1"]
+        dists = [(o, int(rng.integers(0, 2**63)) + (2**63 if k == 5 else 0), rng.normal(size=2), rng.random(2))
+                 for o in observed]
+        raws.append(bytes(ts.serialize_cdr(_pe(ts, agent, dists, "f" * (k % 2)), POLICY_EVALUATION)))
+    raws.append(bytes(ts.serialize_cdr(_pe(ts, "odd", [("x", 1, [1.0, 2.0], [0.5, 0.5])]), POLICY_EVALUATION)))
+    raws.append(bytes(ts.serialize_cdr(_pe(ts, "empty", []), POLICY_EVALUATION)))
+    bad = bytearray(raws[10])
+    bad[-12:-8] = (10**6).to_bytes(4, "little")  # the last std length: same size, undecodable
+    raws.append(bytes(bad))
+    raws.append(raws[11][:-3])  # truncated
+    raws.append(b"\x00\x00" + raws[12][2:])  # big-endian encapsulation, same size as the others
+    cols = decode_policy_evaluation_columns(raws)
+    assert cols is not None and cols.mean.dtype == np.float32 and cols.mean.shape[1] == 2
+    n_errors = 0
+    for i, raw in enumerate(raws):
+        lo, hi = int(cols.offsets[i]), int(cols.offsets[i + 1])
+        try:
+            agent_id, dists = decode_policy_evaluation(raw)
+        except CdrError:
+            assert i in cols.errors and cols.agent_ids[i] is None and lo == hi
+            n_errors += 1
+            continue
+        assert cols.agent_ids[i] == agent_id and hi - lo == len(dists)
+        for j, (o, step, mean, std) in enumerate(dists):
+            assert cols.names[cols.observed_index[lo + j]] == o and int(cols.steps[lo + j]) == step
+            np.testing.assert_array_equal(cols.mean[lo + j], mean)
+            np.testing.assert_array_equal(cols.std[lo + j], std)
+    assert n_errors == 3
+    mixed = raws[:20] + [bytes(ts.serialize_cdr(_pe(ts, "a", [("b", 1, [1.0], [0.5])]), POLICY_EVALUATION))]
+    assert decode_policy_evaluation_columns(mixed) is None  # A = 2 and A = 1: decode message by message
 
 
 def test_sqlite_and_mcap_read_identically(team_bags):

@@ -260,3 +260,103 @@ def test_add_many_equals_add_entry_by_entry_and_counts_bad_rows():
     assert [r.reason for r in rej] == ["action_dim_mismatch"]
     _, rej = many.add_many("nobody", ["a0", "a1"], [9, 9], np.zeros((2, 2)), np.ones((2, 2)))
     assert [r.reason for r in rej] == ["unknown_policy"] * 2
+
+
+# ----------------------------------------------------------------------------------------------------------
+# add_clean: the vectorised join of a whole recording equals add() entry by entry, or declines
+
+
+def _state(asm):
+    return (asm.newest_step, asm._episode_start, dict(asm._streams), dict(asm._done),
+            {s: sorted(k) for s, k in asm._done_by_step.items()}, asm.completed, dict(asm.rejections), asm.expired,
+            asm.pending, asm.action_dim, asm.resets, asm.episode, dict(asm.expired_missing))
+
+
+def _recording(rng, n, steps, jitter, fault):
+    """Entries (policy, observed, step, mean, std) in a random arrival order, steps late by up to ``jitter``;
+    ``fault`` puts one irregularity in (None = clean)."""
+    team = [f"r{i}" for i in range(n)]
+    entries = [(p, o, s) for s in range(steps) for p in team for o in team]
+    lateness = rng.integers(0, jitter + 1, size=len(entries))
+    order = np.argsort(np.array([s for _, _, s in entries]) + lateness + rng.uniform(0, 1, len(entries)),
+                       kind="stable")
+    entries = [entries[i] for i in order]
+    if fault == "duplicate":
+        entries.insert(int(rng.integers(len(entries))), entries[int(rng.integers(len(entries)))])
+    elif fault == "missing":
+        entries.pop(int(rng.integers(len(entries))))
+    elif fault == "unknown_policy":
+        p, o, s = entries[0]
+        entries[0] = ("zz", o, s)
+    elif fault == "unknown_observed":
+        p, o, s = entries[-1]
+        entries[-1] = (p, "zz", s)
+    elif fault == "late":  # one policy's entry arrives long after the horizon moved on
+        entries.append(entries.pop(0))
+    elif fault == "reset":  # the recording restarts at step 0
+        entries += [(p, o, s) for s in range(3) for p in team for o in team]
+    rows = []
+    for p, o, s in entries:
+        mean, std = dist(p, o, s)
+        rows.append((p, o, s, mean.astype(np.float32), std.astype(np.float32)))
+    if fault == "nan":
+        rows[1][3][0] = np.nan
+    if fault == "negative_std":
+        rows[2][4][1] = -0.5
+    return team, rows
+
+
+def _arrays(rows):
+    policies = sorted({r[0] for r in rows})
+    observed = sorted({r[1] for r in rows})
+    return (policies, observed, np.array([policies.index(r[0]) for r in rows]),
+            np.array([observed.index(r[1]) for r in rows]), np.array([r[2] for r in rows], dtype=np.uint64),
+            np.stack([r[3] for r in rows]), np.stack([r[4] for r in rows]))
+
+
+@pytest.mark.parametrize("fault", [None, None, None, "duplicate", "missing", "unknown_policy", "unknown_observed",
+                                   "late", "reset", "nan", "negative_std"])
+@pytest.mark.parametrize("seed", range(4))
+def test_add_clean_equals_add_entry_by_entry_or_declines(fault, seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 5))
+    steps = 80 if fault == "late" else int(rng.integers(3, 30))
+    team, rows = _recording(rng, n, steps, jitter=int(rng.integers(0, 5)), fault=fault)
+    one = SampleAssembler(team, max_pending_steps=20, reset_jump=5)
+    expected, completing = [], []
+    for e, (p, o, s, mean, std) in enumerate(rows):
+        try:
+            got = one.add(p, o, s, mean, std)
+        except Rejected:
+            continue
+        expected += got
+        completing += [e] * len(got)
+    irregular = bool(sum(one.rejections.values()) or one.expired or one.resets or one.pending)
+    assert irregular == (fault is not None)
+    fast = SampleAssembler(team, max_pending_steps=20, reset_jump=5)
+    before = _state(fast)
+    got = fast.add_clean(*_arrays(rows))
+    if irregular:
+        assert got is None and _state(fast) == before
+        return
+    idx, samples = got
+    assert idx.tolist() == completing
+    assert [(x.key, x.step, x.agent_ids, x.episode) for x in samples] == \
+        [(x.key, x.step, x.agent_ids, x.episode) for x in expected]
+    assert all(type(x.key[1]) is int for x in samples)
+    for a, b in zip(samples, expected, strict=True):
+        assert a.mean.dtype == b.mean.dtype == np.float64
+        np.testing.assert_array_equal(a.mean, b.mean)
+        np.testing.assert_array_equal(a.std, b.std)
+    assert _state(fast) == _state(one)
+    # and the assembler carries on exactly like the per-entry one
+    for asm in (one, fast):
+        full_step(asm, steps + 1, tuple(team))
+    assert _state(fast) == _state(one)
+
+
+def test_add_clean_declines_a_used_assembler():
+    team, rows = _recording(np.random.default_rng(5), 2, 4, 0, None)
+    asm = SampleAssembler(team)
+    feed(asm, "r0", "r0", 0)
+    assert asm.add_clean(*_arrays(rows)) is None
