@@ -54,7 +54,6 @@ def headless_steps_per_s(n: int, seconds: float = 2.0) -> float:
 def lockstep_steps_per_s(n: int) -> float:
     import rclpy
     from rclpy.qos import QoSProfile, ReliabilityPolicy
-
     from snd_msgs.msg import Observation
 
     exe = Path(os.environ["SND_BENCH_PREFIX"]) / "lib" / "snd_monitor" / "sim_bridge"

@@ -147,6 +147,7 @@ def _make_node_class():
             if self.discover:
                 self.create_timer(float(p["discovery_period"]), self._discover)
                 self._discover()
+            self._team_active_since: float | None = None  # monotonic time of the first evaluation received
             self.create_timer(min(0.25, self.agent_timeout / 4.0), self._check_timeouts)
             self.create_timer(float(p["diagnostics_period"]), self._publish_diagnostics)
             if self.publish_rate > 0:
@@ -168,8 +169,7 @@ def _make_node_class():
 
         def _apply_team(self) -> None:
             active, known = self._team()
-            for sample in self.asm.set_team(active, observable=known):
-                self._add_sample(sample)
+            self._add_samples(self.asm.set_team(active, observable=known))
             self._dirty = True
 
         def _add_agent(self, agent: str) -> None:
@@ -192,8 +192,12 @@ def _make_node_class():
         def _check_timeouts(self) -> None:
             now = time.monotonic()
             changed = False
+            if self._team_active_since is None:
+                return  # no policy has reported yet: the team is not running, so nobody is silent
             for agent, st in self.agents.items():
-                if st.active and now - st.last_seen > self.agent_timeout:
+                # silence counts from the later of the agent's last message and the team's first one, so a
+                # monitor started long before its team drops nobody at start-up
+                if st.active and now - max(st.last_seen, self._team_active_since) > self.agent_timeout:
                     st.active = False
                     st.silent_since = st.last_seen
                     changed = True
@@ -230,6 +234,8 @@ def _make_node_class():
         def _on_evaluation(self, agent: str, raw: bytes) -> None:
             st = self.agents[agent]
             now = time.monotonic()
+            if self._team_active_since is None:
+                self._team_active_since = now
             st.last_seen = now
             st.messages += 1
             if not st.active:
@@ -270,15 +276,44 @@ def _make_node_class():
                 newest = max(batch.steps)
                 if st.last_step is None or newest > st.last_step or asm.episode != self._episode:
                     st.last_step = newest
-            completed = self._deferred
-            for sample in samples:
-                completed |= self._add_sample(sample)
+            completed = self._add_samples(samples) or self._deferred
             if completed:
                 if now - self._last_publish_time >= self.min_report_interval:
                     self._deferred = False
                     self._request_report()
                 else:  # reports are capped at max_report_rate: the next message (or the fallback timer) sends it
                     self._deferred = True
+
+        def _add_samples(self, samples) -> bool:
+            """Put complete samples into the window, one ``add_many`` per run of samples with the same agents
+            and episode (a message completes up to n samples at once); True when one completes a step that is
+            due a report. A run the window refuses is retried sample by sample, so only the bad one is lost."""
+            due = False
+            i = 0
+            while i < len(samples):
+                first = samples[i]
+                j = i + 1
+                while (j < len(samples) and samples[j].agent_ids == first.agent_ids
+                       and samples[j].episode == first.episode):
+                    j += 1
+                if j - i == 1:
+                    due |= self._add_sample(first)
+                    i = j
+                    continue
+                if first.episode != self._episode:
+                    self._on_reset(-1, first.step)
+                run = samples[i:j]
+                try:
+                    self.window.add_many([s.key for s in run], np.stack([s.mean for s in run]),
+                                         np.stack([s.std for s in run]), first.agent_ids, [s.step for s in run])
+                except ValueError:  # cannot happen for assembler output: find the bad one
+                    for s in run:
+                        due |= self._add_sample(s)
+                else:
+                    for s in run:
+                        due |= self._count_sample(s)
+                i = j
+            return due
 
         def _add_sample(self, sample) -> bool:
             """Put a complete sample into the window; True when it completes a step that is due a report."""
@@ -292,6 +327,10 @@ def _make_node_class():
                 self.get_logger().error(f"window rejected sample {sample.key}: {err}",
                                         throttle_duration_sec=2.0)
                 return False
+            return self._count_sample(sample)
+
+        def _count_sample(self, sample) -> bool:
+            """Bookkeeping for a sample now in the window: completed step counts; True when a report is due."""
             self._dirty = True
             step = sample.step
             self._step_done[step] += 1
