@@ -4,8 +4,10 @@ the same bag in the same run (ratio; target >= 0.5).
 
 Measured, each on the same mcap bag:
   baseline   AnyReader.messages() + AnyReader.deserialize() of every message (what any rosbags tool pays)
-  decode     BagReader + the numpy PolicyEvaluation decoder only (snd_monitor.bag fast path)
-  analysis   analyze.analyze_bags(): read, decode, SampleAssembler, sliding windows (W=100, S=10), whole bag
+  decode     BagReader + the per-message numpy PolicyEvaluation decoder only
+  analysis   analyze.analyze_bags(): read, decode, SampleAssembler, sliding windows (W=100, S=10), whole bag;
+             on this clean bag: column decoder + SampleAssembler.add_clean (vectorised join), add_many windows
+  per-entry  per-message decode + SampleAssembler.add of every entry (the path irregular bags fall back to)
   outputs    snd.csv, summary.json and the three PNGs (reported apart; not part of the throughput)
 """
 
@@ -83,9 +85,26 @@ def main() -> int:
             dists = sum(len(decode_policy_evaluation(raw)[1]) for _topic, _t, raw in reader.messages())
         t_decode = time.perf_counter() - t0
 
-        # decode + SampleAssembler only (the monitor's join, snd_monitor.sampling): its share of the analysis
+        # what the analysis does on a clean bag: read, column decode, one vectorised join (add_clean)
+        from snd_monitor.bag import decode_policy_evaluation_columns
         from snd_monitor.sampling import Rejected, SampleAssembler
 
+        t0 = time.perf_counter()
+        with BagReader(bag) as reader:
+            raws = [raw for _topic, _t, raw in reader.messages()]
+        columns = decode_policy_evaluation_columns(raws)
+        t_columns = time.perf_counter() - t0
+        del raws
+        policy_ids = sorted(set(columns.agent_ids))
+        per_message = np.array([policy_ids.index(a) for a in columns.agent_ids])
+        asm = SampleAssembler([f"agent_{i}" for i in range(N_AGENTS)])
+        t0 = time.perf_counter()
+        joined = asm.add_clean(policy_ids, columns.names, np.repeat(per_message, np.diff(columns.offsets)),
+                               columns.observed_index, columns.steps, columns.mean, columns.std)
+        t_join = time.perf_counter() - t0
+        assert joined is not None and len(joined[1]) == STEPS * N_AGENTS
+
+        # the per-entry path (irregular bags fall back to it): per-message decode + SampleAssembler.add
         asm = SampleAssembler([f"agent_{i}" for i in range(N_AGENTS)])
         t0 = time.perf_counter()
         with BagReader(bag) as reader:
@@ -96,7 +115,7 @@ def main() -> int:
                         asm.add(pid, observed, step, mean, std)
                     except Rejected:
                         pass
-        t_assemble = time.perf_counter() - t0 - t_decode
+        t_per_entry = time.perf_counter() - t0
 
         config = analyze.Config(window=100, stride=10)
         t0 = time.perf_counter()
@@ -116,12 +135,14 @@ def main() -> int:
     base_rate, decode_rate, rate = n / t_base, n / t_decode, n / t_analysis
     ratio = rate / base_rate
     print(f"baseline rosbags read+deserialise: {t_base:6.2f} s  {base_rate:9.0f} msg/s")
-    print(f"fast decode only (BagReader+numpy): {t_decode:6.2f} s  {decode_rate:9.0f} msg/s  "
+    print(f"per-message decode (BagReader+numpy): {t_decode:6.2f} s  {decode_rate:9.0f} msg/s  "
           f"({dists} distributions, x{decode_rate / base_rate:.2f} vs baseline)")
     print(f"analysis (read+assemble+windows):  {t_analysis:6.2f} s  {rate:9.0f} msg/s  "
           f"({len(r.samples)} samples, {len(r.rows)} windows W=100 S=10)")
-    print(f"  of which SampleAssembler.add x{dists}: ~{t_assemble:5.2f} s, DiversityWindow sliding windows: "
-          f"~{t_windows:5.2f} s, decode: ~{t_decode:5.2f} s")
+    print(f"  of which read + column decode: ~{t_columns:5.2f} s, vectorised join (add_clean): ~{t_join:5.2f} s, "
+          f"sliding DiversityWindow (add_many per chunk): ~{t_windows:5.2f} s")
+    print(f"per-entry path for irregular bags (decode + SampleAssembler.add x{dists}): {t_per_entry:6.2f} s "
+          f"(not used on this clean bag)")
     print(f"outputs (CSV, JSON, 3 PNGs):       {t_out:6.2f} s (not in the throughput)")
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"{dt.date.today().isoformat()}")

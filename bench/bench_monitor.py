@@ -1,14 +1,16 @@
 """Benchmark of the live monitor: sustained rate vs a bare rclpy subscriber, and report latency.
 
 For teams of 4, 8 and 16 robots this process publishes PolicyEvaluation messages (one per robot and step, each
-with the robot's policy on every teammate's observation, i.e. n entries) at increasing step rates, first to a
+with the robot's policy on every teammate's observation, i.e. n entries) at increasing step rates (50, 100, 200,
+... steps/s until a level fails, then 3 geometric bisections between the last sustained and the first failed
+rate, i.e. a resolution of x2^(1/8) = 9 %), first to a
 bare rclpy subscriber process (counts messages), then to the installed ``monitor`` executable (window 100,
 publish_every 1). A rate is *sustained* when the bare subscriber receives every message, resp. when the monitor
 completes every sample with none expired (read from /diagnostics). Ratio = highest sustained monitor rate /
 highest sustained bare rate (target >= 0.8). Latency = time from publishing the last evaluation of a step to
 receiving the first /snd report whose last_step covers it, at 50 Hz (target p99 < 10 ms for 8 robots).
 
-Run: ``. scripts/env.sh && python bench/bench_monitor.py`` (about 2-3 minutes; prints a final summary line).
+Run: ``. scripts/env.sh && python bench/bench_monitor.py`` (about 3-4 minutes; prints a final summary line).
 """
 
 from __future__ import annotations
@@ -25,9 +27,13 @@ from pathlib import Path
 import numpy as np
 
 TEAMS = (4, 8, 16)
-RATES = (50, 100, 200, 400, 800, 1600)  # steps/s; messages/s = n * rate
+START_RATE = 50  # steps/s; messages/s = n * rate. Doubled per level up to MAX_RATE until a level fails ...
+MAX_RATE = 3200
+BISECT = 3  # ... then this many geometric bisections between the last OK and the first failed rate (x2^(1/8))
 LEVEL_S = 2.0
+LATENCY_S = 4.0  # the 50 Hz monitor level, whose latencies are reported, runs longer (200 steps, 1600 at n=8)
 DRAIN_S = 1.0
+FLUSH_STEPS = 60  # after a failed monitor level: > max_pending_steps steps at 50 Hz expire what it left behind
 ACTION_DIM = 2
 
 
@@ -206,26 +212,60 @@ def stop(proc) -> None:
             proc.wait(5)
 
 
+def ladder(run, log_row) -> list:
+    """Rates START_RATE, x2, ... until a level fails (or MAX_RATE passes), then BISECT geometric bisections
+    between the highest sustained and the lowest failed rate. ``run(rate)`` -> (row, ok); rows in run order."""
+    rows = []
+    ok_rate, bad_rate = None, None
+    rate = START_RATE
+    while rate <= MAX_RATE:
+        row, ok = run(rate)
+        rows.append(row)
+        log_row(row)
+        if not ok:
+            bad_rate = rate
+            break
+        ok_rate = rate
+        rate *= 2
+    if ok_rate is not None and bad_rate is not None:
+        for _ in range(BISECT):
+            rate = round((ok_rate * bad_rate) ** 0.5)
+            if rate in (ok_rate, bad_rate):
+                break
+            row, ok = run(rate)
+            rows.append(row)
+            log_row(row)
+            if ok:
+                ok_rate = rate
+            else:
+                bad_rate = rate
+    return rows
+
+
 def bench_team(bench: Bench, n: int, log) -> dict:
     bench.make_team(n)
     result = {"n": n, "bare": [], "monitor": [], "latency": None}
     # --- bare subscriber
     bare = subprocess.Popen([sys.executable, __file__, "--bare", str(n)], stdout=subprocess.PIPE, text=True)
     reader = LineReader(bare)
+
+    def run_bare(rate):
+        before = int(reader.last.split()[1]) if reader.last else 0
+        lvl = bench.run_level(rate, LEVEL_S)
+        time.sleep(DRAIN_S)
+        got = int(reader.last.split()[1]) - before
+        ok = got == lvl["messages"] and lvl["achieved"] >= 0.9 * rate
+        return (rate, lvl["achieved"], ok, got, lvl["messages"]), ok
+
+    def log_bare(row):
+        rate, achieved, ok, got, sent = row
+        log(f"  n={n:2d} bare     {rate:5d} steps/s (achieved {achieved:7.1f}, {n * achieved:8.0f} msg/s): "
+            f"received {got}/{sent} {'OK' if ok else 'LOSS'}")
+
     try:
         bench.wait_subscribers(1)
         time.sleep(0.5)
-        for rate in RATES:
-            before = int(reader.last.split()[1]) if reader.last else 0
-            lvl = bench.run_level(rate, LEVEL_S)
-            time.sleep(DRAIN_S)
-            got = int(reader.last.split()[1]) - before
-            ok = got == lvl["messages"]
-            result["bare"].append((rate, lvl["achieved"], ok, got, lvl["messages"]))
-            log(f"  n={n:2d} bare     {rate:5d} steps/s (achieved {lvl['achieved']:7.1f}, "
-                f"{n * lvl['achieved']:8.0f} msg/s): received {got}/{lvl['messages']} {'OK' if ok else 'LOSS'}")
-            if not ok or lvl["achieved"] < 0.9 * rate:
-                break
+        result["bare"] = ladder(run_bare, log_bare)
     finally:
         stop(bare)
     time.sleep(0.5)
@@ -234,6 +274,33 @@ def bench_team(bench: Bench, n: int, log) -> dict:
     mon = subprocess.Popen([installed_monitor(), "--ros-args", "-p", f"agents:={agents}", "-p", "window:=100",
                             "-p", "agent_timeout:=60.0", "-p", "diagnostics_period:=0.2", "-p",
                             "publish_every:=1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def run_monitor(rate):
+        before = dict(bench.diag)
+        bench.reports.clear()
+        lvl = bench.run_level(rate, LATENCY_S if rate == START_RATE else LEVEL_S)
+        time.sleep(DRAIN_S + 0.3)
+        after = dict(bench.diag)
+        completed = int(after["complete_samples"]) - int(before.get("complete_samples", 0))
+        expired = int(after["expired_samples"]) - int(before.get("expired_samples", 0))
+        expected = n * lvl["steps"]
+        ok = completed == expected and expired == 0 and lvl["achieved"] >= 0.9 * rate
+        lat = bench.latencies(lvl["t_last"])
+        if rate == START_RATE:
+            result["latency"] = lat
+        if not ok:  # samples the failed level left pending expire here, not in the next level
+            bench.run_level(50, FLUSH_STEPS / 50)
+            time.sleep(DRAIN_S)
+        return (rate, lvl["achieved"], ok, completed, expected, expired, lat, len(bench.reports)), ok
+
+    def log_monitor(row):
+        rate, achieved, ok, completed, expected, expired, lat, reports = row
+        p50 = np.percentile(lat, 50) * 1e3 if lat.size else float("nan")
+        p99 = np.percentile(lat, 99) * 1e3 if lat.size else float("nan")
+        log(f"  n={n:2d} monitor  {rate:5d} steps/s (achieved {achieved:7.1f}): samples {completed}/{expected}, "
+            f"expired {expired} {'OK' if ok else 'FAIL'}; latency p50 {p50:.2f} ms p99 {p99:.2f} ms "
+            f"({lat.size} steps, {reports} reports)")
+
     try:
         bench.wait_subscribers(1)
         bench.diag = {}
@@ -241,27 +308,7 @@ def bench_team(bench: Bench, n: int, log) -> dict:
         while not bench.diag and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.5)
-        for rate in RATES:
-            before = dict(bench.diag)
-            bench.reports.clear()
-            lvl = bench.run_level(rate, LEVEL_S)
-            time.sleep(DRAIN_S + 0.3)
-            after = dict(bench.diag)
-            completed = int(after["complete_samples"]) - int(before.get("complete_samples", 0))
-            expired = int(after["expired_samples"]) - int(before.get("expired_samples", 0))
-            expected = n * lvl["steps"]
-            ok = completed == expected and expired == 0
-            lat = bench.latencies(lvl["t_last"])
-            result["monitor"].append((rate, lvl["achieved"], ok, completed, expected, expired))
-            if rate == 50:
-                result["latency"] = lat
-            p50 = np.percentile(lat, 50) * 1e3 if lat.size else float("nan")
-            p99 = np.percentile(lat, 99) * 1e3 if lat.size else float("nan")
-            log(f"  n={n:2d} monitor  {rate:5d} steps/s (achieved {lvl['achieved']:7.1f}): samples "
-                f"{completed}/{expected}, expired {expired} {'OK' if ok else 'FAIL'}; latency p50 {p50:.2f} ms "
-                f"p99 {p99:.2f} ms ({lat.size} steps, {len(bench.reports)} reports)")
-            if not ok or lvl["achieved"] < 0.9 * rate:
-                break
+        result["monitor"] = ladder(run_monitor, log_monitor)
     finally:
         stop(mon)
     return result
@@ -299,8 +346,7 @@ def main(argv: list[str] | None = None) -> int:
         lat = r["latency"]
         p50 = np.percentile(lat, 50) * 1e3 if lat is not None and lat.size else float("nan")
         p99 = np.percentile(lat, 99) * 1e3 if lat is not None and lat.size else float("nan")
-        capped = " (publisher-bound)" if r["bare"] and r["bare"][-1][2] and r["monitor"] and r["monitor"][-1][2] \
-            else ""
+        capped = " (both sustained MAX_RATE)" if b >= MAX_RATE * 0.9 and m >= MAX_RATE * 0.9 else ""
         print(f"n={r['n']:2d}: max sustained steps/s monitor {m:.0f} vs bare {b:.0f} -> ratio {ratio:.2f}{capped}; "
               f"latency at 50 Hz p50 {p50:.2f} ms p99 {p99:.2f} ms")
         parts.append(f"n{r['n']} ratio {ratio:.2f} p99@50Hz {p99:.1f}ms")

@@ -684,10 +684,11 @@ def _evaluation_layout(buf: bytes):
     """Where a (decodable) PolicyEvaluation payload keeps its fields, walking exactly as
     :func:`decode_policy_evaluation` does: (structural byte indices, agent_id, observed ids, step offsets,
     mean offsets, mean lengths, std offsets, std lengths). *Structural* bytes are the ones that decide the
-    decoder's path and its strings: byte 1 (endianness), every length/count field and the id strings' bytes.
+    decoder's path and its strings: bytes 0-1 (encapsulation), every length/count field and the id strings'
+    bytes (the same walk as ``ros_util.decode_policy_evaluation``, which checks byte 0 too).
     Two payloads of equal size with equal structural bytes decode to the same ids at the same offsets."""
     base = 4
-    structural = [range(1, 2), range(12, 16)]
+    structural = [range(0, 2), range(12, 16)]  # encapsulation (endianness), frame_id length
     (_sec, _nsec, n) = _HEADER.unpack_from(buf, base)
     pos = 12 + n
     pos += -pos & 3
@@ -744,6 +745,48 @@ class PolicyEvaluationColumns:
     steps: np.ndarray
     mean: np.ndarray
     std: np.ndarray
+
+
+class EvaluationLayoutCache:
+    """Fast path for streams whose PolicyEvaluation payloads repeat a layout (a policy node publishes the same
+    observed ids every step): per stream, the layout of the last payload ``learn`` was given.
+
+    ``lookup(stream, raw)`` returns (agent_id, observed tuple, steps list[int], mean, std float32 [m, A]) when
+    ``raw`` has the learnt payload's size and structural bytes (see :func:`_evaluation_layout`): any decoder
+    that walks the CDR layout (``decode_policy_evaluation`` here and in ``ros_util``) then takes the same path
+    and reads the same ids at the same offsets, so the result is its result, read with three numpy gathers
+    instead of a struct loop. Otherwise None: decode the payload with the decoder and, if it decoded to one A,
+    ``learn`` it. ``learn`` expects a payload that decoder accepted.
+    """
+
+    def __init__(self):
+        self._layouts: dict = {}
+
+    def learn(self, stream, raw: bytes) -> None:
+        buf = bytes(raw)
+        cols, agent_id, observed, step_off, mean_off, mean_len, _std_off, std_len = layout = _evaluation_layout(buf)
+        lengths = set(mean_len) | set(std_len)
+        if not observed or len(lengths) != 1 or 0 in lengths:
+            self._layouts.pop(stream, None)
+            return
+        action_dim = next(iter(lengths))
+        values = np.arange(4 * action_dim)
+        self._layouts[stream] = (
+            len(buf), cols, np.frombuffer(buf, dtype=np.uint8)[cols].copy(), agent_id, tuple(observed),
+            (np.asarray(step_off)[:, None] + np.arange(8)).reshape(-1),
+            (np.asarray(mean_off)[:, None] + values).reshape(-1),
+            (np.asarray(layout[6])[:, None] + values).reshape(-1), action_dim)
+
+    def lookup(self, stream, raw: bytes):
+        layout = self._layouts.get(stream)
+        if layout is None or len(raw) != layout[0]:
+            return None
+        size, cols, structural, agent_id, observed, step_cols, mean_cols, std_cols, action_dim = layout
+        view = np.frombuffer(raw, dtype=np.uint8)
+        if not np.array_equal(view[cols], structural):
+            return None
+        return (agent_id, observed, view[step_cols].view("<u8").tolist(),
+                view[mean_cols].view("<f4").reshape(-1, action_dim), view[std_cols].view("<f4").reshape(-1, action_dim))
 
 
 #: A group of same-size payloads tries at most this many templates; the rest are decoded one by one.

@@ -10,9 +10,12 @@ Publishes: /snd (snd_msgs/SystemDiversity), /snd/latest (same, TRANSIENT_LOCAL d
 (std_msgs/Float64), /snd/distance_matrix (std_msgs/Float64MultiArray, dims labelled with the agent ids) and
 /diagnostics (diagnostic_msgs/DiagnosticArray, about 1 Hz).
 
-Hot path: a subscription callback converts the entries (np.frombuffer) and feeds the assembler and window
-(O(n^2 A) per completed sample). Reports are computed in a guard-condition callback, so a burst of samples
-leads to one report (O(n^2) reads + HSE), not one per sample.
+Hot path: a subscription callback takes its message and up to ``DRAIN_MESSAGES`` more already waiting on any
+evaluation topic (one executor round trip for a burst), decodes each (a stream repeating its last layout is
+read with numpy gathers, ``bag.EvaluationLayoutCache``; else ``ros_util.decode_policy_evaluation``), feeds the
+assembler (``add_many`` per message) and puts the samples completed in the callback into the window with one
+``DiversityWindow.add_many`` per run (O(n^2 A) per sample). Reports are computed in a guard-condition callback,
+so a burst of samples leads to one report (O(n^2) reads + HSE), not one per sample.
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ from snd_monitor.ros_util import (
 EVALUATION_TYPE = "snd_msgs/msg/PolicyEvaluation"
 #: Without a step-triggered report for this long while new samples arrived, publish anyway (s).
 FALLBACK_PUBLISH_S = 0.25
+#: A subscription callback also takes up to this many evaluations already waiting (on any topic).
+DRAIN_MESSAGES = 64
 
 
 @dataclass
@@ -63,6 +68,8 @@ def _make_node_class():
     from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 
     from snd_monitor import diversity
+    from snd_monitor.bag import EvaluationLayoutCache
+    from snd_monitor.ros_util import PolicyEvaluationBatch
     from snd_monitor.sampling import Rejected, SampleAssembler
 
     class MonitorNode(Node):
@@ -117,6 +124,8 @@ def _make_node_class():
             self.min_report_interval = 1.0 / p["max_report_rate"] if p["max_report_rate"] > 0 else 0.0
             self._deferred = False  # a step-triggered report waits for min_report_interval
 
+            self._layouts = EvaluationLayoutCache()
+            self._sample_buffer: list = []  # completed samples of the running callback, not yet in the window
             self.asm = SampleAssembler(max_pending_steps=int(p["max_pending_steps"]),
                                        action_dim=int(p["action_dim"]) or None,
                                        reset_jump=int(p["reset_jump"]), on_reset=self._on_reset)
@@ -168,6 +177,8 @@ def _make_node_class():
             return active, list(self.agents)
 
         def _apply_team(self) -> None:
+            if self._sample_buffer:  # samples completed before the team change go first
+                self._flush_samples()
             active, known = self._team()
             self._add_samples(self.asm.set_team(active, observable=known))
             self._dirty = True
@@ -219,6 +230,8 @@ def _make_node_class():
         def _on_reset(self, previous_step: int, new_step: int) -> None:
             self.get_logger().info(f"observation steps jumped back ({previous_step} -> {new_step}): reset, "
                                    "starting a new window")
+            if self._sample_buffer:  # the old episode's samples of this callback, as if added one by one
+                self._add_samples(self._take_buffer())
             self.window.clear()
             self._step_done.clear()
             self._last_published_step = None
@@ -232,6 +245,30 @@ def _make_node_class():
                                       throttle_duration_sec=2.0)
 
         def _on_evaluation(self, agent: str, raw: bytes) -> None:
+            """Subscription callback: this message, then up to DRAIN_MESSAGES more that are already waiting on
+            any evaluation topic, taken here instead of one executor round trip each (the executor rebuilds
+            its wait set per round trip, which costs more than decoding and joining a message). Each stream
+            stays in order; the assembler joins any order across streams."""
+            self._handle_evaluation(agent, raw)
+            budget = DRAIN_MESSAGES
+            while budget > 0:
+                took = False
+                for name, st in list(self.agents.items()):
+                    sub = st.subscription
+                    try:
+                        with sub.handle:
+                            taken = sub.handle.take_message(sub.msg_type, True)
+                    except Exception:  # noqa: BLE001 - a subscription destroyed meanwhile (InvalidHandle)
+                        continue
+                    if taken is not None:
+                        self._handle_evaluation(name, taken[0])
+                        took = True
+                        budget -= 1
+                if not took:
+                    break
+            self._flush_samples()
+
+        def _handle_evaluation(self, agent: str, raw: bytes) -> None:
             st = self.agents[agent]
             now = time.monotonic()
             if self._team_active_since is None:
@@ -243,13 +280,19 @@ def _make_node_class():
                 st.silent_since = None
                 self.get_logger().info(f"agent {agent} is back: it rejoins the team")
                 self._apply_team()
-            try:
-                batch = decode_policy_evaluation(raw)
-            except ValueError as err:
-                self.node_rejections["malformed"] += 1
-                self._reject(agent, "malformed", f"undecodable PolicyEvaluation on /{agent}/policy_evaluation: "
-                                                 f"{err}")
-                return
+            batch = self._layouts.lookup(agent, raw)  # same layout as this stream's last message: numpy gathers
+            if batch is not None:
+                batch = PolicyEvaluationBatch(*batch)
+            else:
+                try:
+                    batch = decode_policy_evaluation(raw)
+                except ValueError as err:
+                    self.node_rejections["malformed"] += 1
+                    self._reject(agent, "malformed", f"undecodable PolicyEvaluation on /{agent}/policy_evaluation: "
+                                                     f"{err}")
+                    return
+                if batch.mean is not None:
+                    self._layouts.learn(agent, raw)
             if batch.agent_id != agent:
                 self.node_rejections["malformed"] += 1
                 self._reject(agent, "malformed", f"message on /{agent}/policy_evaluation says agent_id "
@@ -276,9 +319,18 @@ def _make_node_class():
                 newest = max(batch.steps)
                 if st.last_step is None or newest > st.last_step or asm.episode != self._episode:
                     st.last_step = newest
-            completed = self._add_samples(samples) or self._deferred
+            self._sample_buffer += samples  # into the window at the end of the callback (_flush_samples)
+
+        def _take_buffer(self) -> list:
+            samples, self._sample_buffer = self._sample_buffer, []
+            return samples
+
+        def _flush_samples(self) -> None:
+            """Samples completed by the messages of one callback go into the window together (one add_many
+            per run), then a report is requested if a step became due."""
+            completed = self._add_samples(self._take_buffer()) or self._deferred
             if completed:
-                if now - self._last_publish_time >= self.min_report_interval:
+                if time.monotonic() - self._last_publish_time >= self.min_report_interval:
                     self._deferred = False
                     self._request_report()
                 else:  # reports are capped at max_report_rate: the next message (or the fallback timer) sends it

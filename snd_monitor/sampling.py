@@ -241,27 +241,67 @@ class SampleAssembler:
             flags = np.where(non_finite, 1, np.where((sd < 0).any(axis=1), 2, 0))
         out: list[Sample] = []
         observable = self.observable
+        streams = self._streams
+        pending = self._pending
+        done = self._done
+        team_size = len(self.team)
+        horizon = self.max_pending_steps
+        reset_jump = self.reset_jump
         for i in range(m):
             observed = observed_agent_ids[i]
             step = steps[i]
-            if flags is not None and flags[i]:
-                reason = "non_finite" if flags[i] == 1 else "negative_std"
-                rejected.append(self._reject(reason, f"policy {policy_id!r} on {observed!r} step {step}: mean "
-                                                     f"{mu[i].tolist()} std {sd[i].tolist()}"))
+            # row checks in add's order: step, observed id, values
+            if type(step) is not int:
+                if isinstance(step, bool) or not isinstance(step, (int, np.integer)):
+                    step = -1
+                step = int(step)
+            if step < 0:
+                rejected.append(self._reject("malformed", f"policy {policy_id!r} on {observed!r}: step "
+                                                          f"{steps[i]!r} must be an int >= 0"))
                 continue
             if observed not in observable:
                 rejected.append(self._reject("unknown_observed_agent", f"policy {policy_id!r} on {observed!r} "
                                              f"step {step}: {observed!r} is not on the team "
                                              f"{sorted(observable)}"))
                 continue
-            if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
-                rejected.append(self._reject("malformed", f"policy {policy_id!r} on {observed!r}: step {step!r}"
-                                                          " must be an int >= 0"))
+            if flags is not None and flags[i]:
+                reason = "non_finite" if flags[i] == 1 else "negative_std"
+                rejected.append(self._reject(reason, f"policy {policy_id!r} on {observed!r} step {step}: mean "
+                                                     f"{mu[i].tolist()} std {sd[i].tolist()}"))
                 continue
-            try:
-                out += self._place(policy_id, observed, int(step), mu[i], sd[i])
-            except Rejected as err:
-                rejected.append(err)
+            # Fast path = _place's common case, inlined: same episode, no reset, not stale, not completed, not
+            # a duplicate. Anything else goes through _place (which rejects it or handles the reset).
+            stream = (policy_id, observed)
+            key = (observed, step)
+            last = streams.get(stream)
+            newest = self.newest_step
+            entry = pending.get(key)
+            if (self._old_streams or self.action_dim is None
+                    or (last is not None and (last[0] != self.episode or step + reset_jump < last[1]))
+                    or (newest is not None and step < newest - horizon) or key in done
+                    or (entry is not None and policy_id in entry.rows)):
+                try:
+                    out += self._place(policy_id, observed, step, mu[i], sd[i])
+                except Rejected as err:
+                    rejected.append(err)
+                continue
+            streams[stream] = (self.episode, step)
+            if entry is None:
+                entry = pending[key] = _Pending(step)
+                keys = self._by_step.get(step)
+                if keys is None:
+                    self._by_step[step] = {key}
+                else:
+                    keys.add(key)
+            rows = entry.rows
+            rows[policy_id] = (mu[i], sd[i])
+            if len(rows) == team_size:
+                out.append(self._complete(key))
+            if newest is None or step > newest:
+                self.newest_step = step
+                if self._episode_start is None:
+                    self._episode_start = step
+                self._expire_below(step - horizon)
         return out, rejected
 
     def _place(self, policy_id: str, observed_agent_id: str, step: int, mu: np.ndarray,

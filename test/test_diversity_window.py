@@ -336,7 +336,6 @@ def test_add_many_equals_repeated_add_with_evictions_joins_and_leaves(metric):
     one = DiversityWindow(metric, max_age_steps=25, max_samples=120)
     many = DiversityWindow(metric, max_age_steps=25, max_samples=120)
     current = list(pool[:4])
-    k0 = 0
     worst = 0.0
     for batch, (lo, hi) in enumerate(_batches(rng, 6_000, 40)):
         if rng.random() < 0.05 and len(current) > 2:  # an agent leaves ...
@@ -352,12 +351,11 @@ def test_add_many_equals_repeated_add_with_evictions_joins_and_leaves(metric):
         scale = 10.0 ** rng.uniform(-3, 3, size=(k, 1, 1))
         mean = rng.normal(size=(k, len(ids), 3)) * scale
         std = rng.uniform(0.01, 1.0, size=(k, len(ids), 3)) * scale
-        steps = [k0 // 6 - int(rng.integers(0, 30 if rng.random() < 0.1 else 3)) for k0 in range(lo, hi)]
+        steps = [j // 6 - int(rng.integers(0, 30 if rng.random() < 0.1 else 3)) for j in range(lo, hi)]
         keys = [("obs", j) for j in range(lo, hi)]
         for j in range(k):
             one.add(keys[j], mean[j], std[j], agent_ids=ids, step=steps[j])
         many.add_many(keys, mean, std, agent_ids=ids, steps=steps)
-        k0 = hi
         assert len(many) == len(one) and many.n_added == one.n_added and many.n_evicted == one.n_evicted
         assert many.agent_ids == one.agent_ids
         assert (many.first_step, many.last_step) == (one.first_step, one.last_step)

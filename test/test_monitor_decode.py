@@ -58,3 +58,48 @@ def test_ragged_empty_and_broken_payloads():
         decode_policy_evaluation(raw[: len(raw) // 2])
     with pytest.raises(ValueError):
         decode_policy_evaluation(b"\x00\x00" + raw[2:])  # big-endian flag
+
+
+def test_layout_cache_reads_what_the_decoder_reads():
+    """The monitor's per-stream layout cache (bag.EvaluationLayoutCache) on a stream of rclpy payloads: same-layout
+    payloads come from the cache and equal ros_util.decode_policy_evaluation; other ids, lengths, frame ids,
+    ragged or broken payloads miss the cache (None), so the decoder handles them."""
+    require_workspace()
+    from rclpy.serialization import serialize_message
+
+    from snd_monitor.bag import EvaluationLayoutCache
+    from snd_monitor.ros_util import decode_policy_evaluation
+
+    rng = np.random.default_rng(7)
+    cache = EvaluationLayoutCache()
+    ids = ["agent_0", "agent_1", "agent_2"]
+    hits = misses = 0
+    for k in range(200):
+        variant = k % 10
+        these = ["agent_3", "agent_1", "agent_2"] if variant == 3 else ids  # same size, other id
+        dim = 2 if variant != 5 else 3
+        entries = [(o, int(rng.integers(0, 2**63)), rng.normal(size=dim), rng.uniform(size=dim)) for o in these]
+        if variant == 7:
+            entries[1] = (entries[1][0], entries[1][1], rng.normal(size=1), rng.uniform(size=2))  # ragged
+        raw = serialize_message(make("robot_7" if variant != 8 else "robot_8", entries, "m" * (variant == 9)))
+        if variant == 6:
+            raw = b"\x01" + raw[1:]  # big-endian flag, same size
+        got = cache.lookup("robot_7", raw)
+        try:
+            ref = decode_policy_evaluation(raw)
+        except ValueError:
+            assert got is None
+            continue
+        if got is None:
+            misses += 1
+            if ref.mean is not None:
+                cache.learn("robot_7", raw)
+            continue
+        hits += 1
+        agent_id, observed, steps, mean, std = got
+        assert ref.mean is not None and agent_id == ref.agent_id and list(observed) == ref.observed
+        assert steps == ref.steps and all(type(s) is int for s in steps)
+        np.testing.assert_array_equal(mean, ref.mean)
+        np.testing.assert_array_equal(std, ref.std)
+        assert mean.dtype == np.float32
+    assert hits >= 30 and misses >= 30

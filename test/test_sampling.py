@@ -360,3 +360,46 @@ def test_add_clean_declines_a_used_assembler():
     asm = SampleAssembler(team)
     feed(asm, "r0", "r0", 0)
     assert asm.add_clean(*_arrays(rows)) is None
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_add_many_equals_add_on_random_streams_with_resets_duplicates_and_stale_rows(seed):
+    """Random messages (one policy, several rows) with out-of-order and late steps, duplicates, resets, NaN,
+    negative std, unknown observed ids and odd step types: add_many == add row by row (samples, reasons, state)."""
+    rng = np.random.default_rng(100 + seed)
+    team = [f"r{i}" for i in range(int(rng.integers(1, 5)))]
+    resets = []
+    one = SampleAssembler(team, max_pending_steps=12, reset_jump=3, on_reset=lambda a, b: resets.append((a, b)))
+    many = SampleAssembler(team, max_pending_steps=12, reset_jump=3)
+    base = 0
+    for _k in range(600):
+        if rng.random() < 0.01:
+            base = 0  # a reset: every stream restarts
+        base += int(rng.random() < 0.4)
+        policy = team[int(rng.integers(len(team)))]
+        rows = int(rng.integers(1, 6))
+        observed = [team[int(rng.integers(len(team)))] if rng.random() > 0.03 else "zz" for _ in range(rows)]
+        steps = [max(0, base - int(rng.integers(0, 3)) - (20 if rng.random() < 0.03 else 0)) for _ in range(rows)]
+        if rng.random() < 0.03:
+            steps[0] = [np.int64(steps[0]), True, -1, 2.0][int(rng.integers(4))]
+        mean = rng.normal(size=(rows, 2))
+        std = rng.uniform(0.1, 1.0, size=(rows, 2))
+        if rng.random() < 0.03:
+            mean[int(rng.integers(rows)), 0] = np.nan
+        if rng.random() < 0.03:
+            std[int(rng.integers(rows)), 1] = -1.0
+        got_one, rej_one = [], []
+        for o, s, mu, sd in zip(observed, steps, mean, std, strict=True):
+            try:
+                got_one += one.add(policy, o, s, mu, sd)
+            except Rejected as err:
+                rej_one.append(err.reason)
+        got_many, rej_many = many.add_many(policy, observed, steps, mean, std)
+        assert [r.reason for r in rej_many] == rej_one
+        assert [(x.key, x.episode, x.agent_ids) for x in got_many] == [(x.key, x.episode, x.agent_ids)
+                                                                       for x in got_one]
+        for a, b in zip(got_many, got_one, strict=True):
+            np.testing.assert_array_equal(a.mean, b.mean)
+            np.testing.assert_array_equal(a.std, b.std)
+        assert _state(many) == _state(one)
+    assert one.resets and one.completed and one.expired and set(one.rejections) >= {"stale", "duplicate"}
