@@ -60,7 +60,8 @@ def main() -> int:
     from rosbags.highlevel import AnyReader
 
     from snd_monitor import analyze
-    from snd_monitor.bag import BagReader, decode_policy_evaluation
+    from snd_monitor.bag import BagReader
+    from snd_monitor.cdr import decode_policy_evaluation
 
     with tempfile.TemporaryDirectory(prefix="bench_analyze_") as tmp:
         bag = Path(tmp) / "bench"
@@ -86,7 +87,7 @@ def main() -> int:
         t_decode = time.perf_counter() - t0
 
         # what the analysis does on a clean bag: read, column decode, one vectorised join (add_clean)
-        from snd_monitor.bag import decode_policy_evaluation_columns
+        from snd_monitor.cdr import decode_policy_evaluation_columns
         from snd_monitor.sampling import Rejected, SampleAssembler
 
         t0 = time.perf_counter()

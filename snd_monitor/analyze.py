@@ -43,10 +43,8 @@ from snd_monitor.bag import (
     SYSTEM_DIVERSITY,
     BagError,
     BagReader,
-    CdrError,
-    decode_policy_evaluation,
-    decode_policy_evaluation_columns,
 )
+from snd_monitor.cdr import CdrError, decode_policy_evaluation, decode_policy_evaluation_columns
 from snd_monitor.diversity import HSE_CLUSTERINGS, SYMMETRIC_METRICS, DiversityWindow
 from snd_monitor.sampling import Rejected, SampleAssembler
 

@@ -12,7 +12,7 @@ Publishes: /snd (snd_msgs/SystemDiversity), /snd/latest (same, TRANSIENT_LOCAL d
 
 Hot path: a subscription callback takes its message and up to ``DRAIN_MESSAGES`` more already waiting on any
 evaluation topic (one executor round trip for a burst), decodes each (a stream repeating its last layout is
-read with numpy gathers, ``bag.EvaluationLayoutCache``; else ``ros_util.decode_policy_evaluation``), feeds the
+read with numpy gathers, ``cdr.EvaluationLayoutCache``; else ``cdr.decode_policy_evaluation_batch``), feeds the
 assembler (``add_many`` per message) and puts the samples completed in the callback into the window with one
 ``DiversityWindow.add_many`` per run (O(n^2 A) per sample). Reports are computed in a guard-condition callback,
 so a burst of samples leads to one report (O(n^2) reads + HSE), not one per sample.
@@ -32,7 +32,6 @@ from snd_monitor.policy_node import AGENT_ID_RE, validate_agent_ids
 from snd_monitor.ros_util import (
     REPORT_DEPTH,
     declare_typed_parameters,
-    decode_policy_evaluation,
     latched_qos,
     run_node,
     stream_qos,
@@ -68,8 +67,7 @@ def _make_node_class():
     from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 
     from snd_monitor import diversity
-    from snd_monitor.bag import EvaluationLayoutCache
-    from snd_monitor.ros_util import PolicyEvaluationBatch
+    from snd_monitor.cdr import EvaluationLayoutCache, PolicyEvaluationBatch, decode_policy_evaluation_batch
     from snd_monitor.sampling import Rejected, SampleAssembler
 
     class MonitorNode(Node):
@@ -186,7 +184,7 @@ def _make_node_class():
         def _add_agent(self, agent: str) -> None:
             from snd_msgs.msg import PolicyEvaluation
 
-            # raw=True: the callback gets the CDR bytes, decoded in one pass by ros_util.decode_policy_evaluation
+            # raw=True: the callback gets the CDR bytes, decoded in one pass by snd_monitor.cdr
             sub = self.create_subscription(PolicyEvaluation, f"/{agent}/policy_evaluation",
                                            partial(self._on_evaluation, agent), stream_qos(), raw=True)
             self.agents[agent] = AgentState(sub, time.monotonic())
@@ -285,7 +283,7 @@ def _make_node_class():
                 batch = PolicyEvaluationBatch(*batch)
             else:
                 try:
-                    batch = decode_policy_evaluation(raw)
+                    batch = decode_policy_evaluation_batch(raw)
                 except ValueError as err:
                     self.node_rejections["malformed"] += 1
                     self._reject(agent, "malformed", f"undecodable PolicyEvaluation on /{agent}/policy_evaluation: "

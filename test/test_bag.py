@@ -20,13 +20,11 @@ from snd_monitor.bag import (  # noqa: E402
     BagError,
     BagReader,
     BagWriter,
-    CdrError,
-    decode_policy_evaluation,
-    decode_policy_evaluation_columns,
     qos_profile,
     shipped_msg_definitions,
     snd_typestore,
 )
+from snd_monitor.cdr import CdrError, decode_policy_evaluation, decode_policy_evaluation_columns  # noqa: E402
 
 
 def _pe(ts, agent_id, dists, frame=""):

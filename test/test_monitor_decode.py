@@ -1,4 +1,4 @@
-"""ros_util.decode_policy_evaluation (the monitor's raw-subscription decoder) agrees with rclpy's deserializer."""
+"""cdr.decode_policy_evaluation_batch (the monitor's raw-subscription decoder) agrees with rclpy's deserializer."""
 
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ def test_uniform_batches_decode_exactly(frame_id, ids):
     require_workspace()
     from rclpy.serialization import serialize_message
 
-    from snd_monitor.ros_util import decode_policy_evaluation
+    from snd_monitor.cdr import decode_policy_evaluation_batch as decode_policy_evaluation
 
     rng = np.random.default_rng(len(ids))
     entries = [(o, int(rng.integers(0, 2**40)), rng.normal(size=3), rng.uniform(size=3)) for o in ids]
@@ -43,7 +43,7 @@ def test_ragged_empty_and_broken_payloads():
     require_workspace()
     from rclpy.serialization import serialize_message
 
-    from snd_monitor.ros_util import decode_policy_evaluation
+    from snd_monitor.cdr import decode_policy_evaluation_batch as decode_policy_evaluation
 
     entries = [("a", 1, [1.0, 2.0], [0.5, 0.5]), ("b", 2, [1.0, 2.0, 3.0], [0.1]), ("c", 3, [], [])]
     raw = serialize_message(make("r", entries))
@@ -61,14 +61,14 @@ def test_ragged_empty_and_broken_payloads():
 
 
 def test_layout_cache_reads_what_the_decoder_reads():
-    """The monitor's per-stream layout cache (bag.EvaluationLayoutCache) on a stream of rclpy payloads: same-layout
-    payloads come from the cache and equal ros_util.decode_policy_evaluation; other ids, lengths, frame ids,
+    """The monitor's per-stream layout cache (cdr.EvaluationLayoutCache) on a stream of rclpy payloads: same-layout
+    payloads come from the cache and equal cdr.decode_policy_evaluation_batch; other ids, lengths, frame ids,
     ragged or broken payloads miss the cache (None), so the decoder handles them."""
     require_workspace()
     from rclpy.serialization import serialize_message
 
-    from snd_monitor.bag import EvaluationLayoutCache
-    from snd_monitor.ros_util import decode_policy_evaluation
+    from snd_monitor.cdr import EvaluationLayoutCache
+    from snd_monitor.cdr import decode_policy_evaluation_batch as decode_policy_evaluation
 
     rng = np.random.default_rng(7)
     cache = EvaluationLayoutCache()

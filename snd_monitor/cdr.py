@@ -1,0 +1,350 @@
+"""Decoding serialized snd_msgs/PolicyEvaluation without building message objects: one place for the CDR
+layout, used by the live monitor (raw subscriptions) and the bag analyser (recorded payloads). Pure (struct,
+numpy); no rclpy, no rosbags.
+
+Layout (little-endian XCDR1 as rmw_fastrtps sends it and rosbag2 stores it; alignment relative to the byte after
+the 4-byte encapsulation header): Header{int32 sec, uint32 nanosec, string frame_id}, string agent_id, uint32
+count, then per ActionDistribution: string observed_agent_id, pad to 8, uint64 observation_step, uint32 n + n
+float32 (mean), uint32 k + k float32 (std). Strings are uint32 length (including the NUL) + bytes.
+
+* :func:`decode_policy_evaluation` -> (agent_id, [(observed_agent_id, step, mean float32[n], std float32[k])]).
+* :func:`decode_policy_evaluation_batch` -> :class:`PolicyEvaluationBatch`, means and stds as [m, A] arrays
+  gathered in one numpy call (the monitor's form).
+* :class:`EvaluationLayoutCache` and :func:`decode_policy_evaluation_columns`: payloads that repeat a learnt
+  layout are read with numpy gathers at the learnt offsets, skipping the walk.
+All of them walk the payload with :func:`_walk`; tests check them against rclpy's and rosbags' deserialisers.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_HEADER = struct.Struct("<iII")  # stamp.sec, stamp.nanosec, frame_id length
+_MIN_ENTRY_BYTES = 20  # string length + NUL, u64 step, two u32 counts (alignment padding aside)
+
+
+class CdrError(ValueError):
+    """Malformed CDR payload."""
+
+
+class _Layout(NamedTuple):
+    """Where a PolicyEvaluation payload keeps its fields (byte offsets into the payload)."""
+
+    agent_id: str
+    observed: list
+    step_off: list
+    mean_off: list
+    mean_len: list
+    std_off: list
+    std_len: list
+    structural: list | None  # ranges of the bytes that decide the walk (see _evaluation_layout), if asked
+
+
+def _walk(buf: bytes, structural: bool = False) -> _Layout:
+    """Walk a PolicyEvaluation payload, checking every bound. Raises CdrError on a truncated, big-endian or
+    inconsistent payload. With ``structural``, also records the byte ranges that decide the walk: bytes 0-1
+    (encapsulation), every length/count field and the id strings' bytes."""
+    size = len(buf)
+    if size < 20 or buf[0] != 0 or buf[1] != 1:
+        raise CdrError("not a little-endian CDR payload" if size >= 2 else "payload too short")
+    base = 4
+    u32 = _U32.unpack_from
+    ranges = [range(0, 2), range(12, 16)] if structural else None
+    try:
+        _sec, _nsec, n = _HEADER.unpack_from(buf, base)
+        pos = 12 + n  # relative offset after frame_id
+        pos += -pos & 3
+        (n,) = u32(buf, base + pos)
+        start = base + pos + 4
+        if n == 0 or start + n > size:
+            raise CdrError("agent_id out of bounds")
+        if structural:
+            ranges += [range(base + pos, start), range(start, start + n - 1)]
+        agent_id = buf[start:start + n - 1].decode()
+        pos += 4 + n
+        pos += -pos & 3
+        (count,) = u32(buf, base + pos)
+        if structural:
+            ranges.append(range(base + pos, base + pos + 4))
+        pos += 4
+        if count > (size - base - pos) // _MIN_ENTRY_BYTES:
+            raise CdrError(f"distribution count {count} exceeds the payload")
+        observed, step_off, mean_off, mean_len, std_off, std_len = [], [], [], [], [], []
+        for _ in range(count):
+            pos += -pos & 3
+            (n,) = u32(buf, base + pos)
+            start = base + pos + 4
+            if n == 0 or start + n > size:
+                raise CdrError("observed_agent_id out of bounds")
+            if structural:
+                ranges += [range(base + pos, start), range(start, start + n - 1)]
+            observed.append(buf[start:start + n - 1].decode())
+            pos += 4 + n
+            pos += -pos & 7
+            if base + pos + 12 > size:
+                raise CdrError("observation_step out of bounds")
+            step_off.append(base + pos)
+            pos += 8
+            (n,) = u32(buf, base + pos)
+            if structural:
+                ranges.append(range(base + pos, base + pos + 4))
+            pos += 4
+            if base + pos + 4 * n + 4 > size:
+                raise CdrError("mean out of bounds")
+            mean_off.append(base + pos)
+            mean_len.append(n)
+            pos += 4 * n
+            (m,) = u32(buf, base + pos)
+            if structural:
+                ranges.append(range(base + pos, base + pos + 4))
+            pos += 4
+            if base + pos + 4 * m > size:
+                raise CdrError("std out of bounds")
+            std_off.append(base + pos)
+            std_len.append(m)
+            pos += 4 * m
+    except struct.error as err:
+        raise CdrError(f"truncated payload ({err})") from None
+    except UnicodeDecodeError as err:
+        raise CdrError(f"string is not UTF-8 ({err})") from None
+    return _Layout(agent_id, observed, step_off, mean_off, mean_len, std_off, std_len, ranges)
+
+
+def _steps(buf: bytes, step_off: list) -> list[int]:
+    return [_U64.unpack_from(buf, o)[0] for o in step_off]
+
+
+def decode_policy_evaluation(raw: bytes | memoryview) -> tuple[str, list[tuple[str, int, np.ndarray, np.ndarray]]]:
+    """(agent_id, [(observed_agent_id, observation_step, mean float32[n], std float32[k]), ...]); header
+    skipped. Raises CdrError (a ValueError) on a malformed payload."""
+    buf = raw if isinstance(raw, bytes) else bytes(raw)
+    lay = _walk(buf)
+    frombuffer = np.frombuffer
+    return lay.agent_id, [
+        (o, s, frombuffer(buf, "<f4", nm, mo), frombuffer(buf, "<f4", ns, so))
+        for o, s, mo, nm, so, ns in zip(lay.observed, _steps(buf, lay.step_off), lay.mean_off, lay.mean_len,
+                                        lay.std_off, lay.std_len, strict=True)
+    ]
+
+
+class PolicyEvaluationBatch:
+    """A decoded PolicyEvaluation: ``agent_id``, per entry ``observed`` (str) and ``steps`` (int), and either
+    ``mean``/``std`` float32 [m, A] (every entry has A values in both) or, for ragged input, ``ragged`` =
+    list of per-entry (mean float32[n], std float32[k])."""
+
+    __slots__ = ("agent_id", "observed", "steps", "mean", "std", "ragged")
+
+    def __init__(self, agent_id, observed, steps, mean=None, std=None, ragged=None):
+        self.agent_id = agent_id
+        self.observed = observed
+        self.steps = steps
+        self.mean = mean
+        self.std = std
+        self.ragged = ragged
+
+
+def decode_policy_evaluation_batch(raw: bytes | memoryview) -> PolicyEvaluationBatch:
+    """The payload as a :class:`PolicyEvaluationBatch`: one walk, then a single numpy gather for all means and
+    stds when every entry has the same length A in both (ragged per-entry arrays otherwise)."""
+    buf = raw if isinstance(raw, bytes) else bytes(raw)
+    lay = _walk(buf)
+    steps = _steps(buf, lay.step_off)
+    dims = set(zip(lay.mean_len, lay.std_len, strict=True))
+    if len(dims) == 1:
+        na, nb = next(iter(dims))
+        if na == nb and na > 0:
+            view = np.frombuffer(buf, dtype="<f4", count=len(buf) // 4)
+            cols = np.arange(na)
+            mean = view[np.asarray(lay.mean_off, dtype=np.intp)[:, None] // 4 + cols]
+            std = view[np.asarray(lay.std_off, dtype=np.intp)[:, None] // 4 + cols]
+            return PolicyEvaluationBatch(lay.agent_id, lay.observed, steps, mean, std)
+    ragged = [(np.frombuffer(buf, "<f4", nm, mo), np.frombuffer(buf, "<f4", ns, so))
+              for mo, nm, so, ns in zip(lay.mean_off, lay.mean_len, lay.std_off, lay.std_len, strict=True)]
+    return PolicyEvaluationBatch(lay.agent_id, lay.observed, steps, ragged=ragged)
+
+
+def _evaluation_layout(buf: bytes):
+    """Where a decodable PolicyEvaluation payload keeps its fields: (structural byte indices, agent_id, observed
+    ids, step offsets, mean offsets, mean lengths, std offsets, std lengths). *Structural* bytes decide the walk
+    and its strings, so two payloads of equal size with equal structural bytes decode to the same ids at the
+    same offsets."""
+    lay = _walk(buf, structural=True)
+    cols = np.fromiter((i for r in lay.structural for i in r), dtype=np.intp)
+    return cols, lay.agent_id, lay.observed, lay.step_off, lay.mean_off, lay.mean_len, lay.std_off, lay.std_len
+
+
+@dataclass
+class PolicyEvaluationColumns:
+    """Many PolicyEvaluation payloads decoded into columns; entries of message i are
+    ``offsets[i]:offsets[i + 1]`` (none for an undecodable message, whose error is in ``errors``).
+
+    agent_ids [M] (None where undecodable); names: the observed ids; observed_index [E] into names;
+    steps [E] uint64; mean, std [E, A] float32 (every entry of every decodable message has A values in both).
+    """
+
+    agent_ids: list
+    errors: dict
+    offsets: np.ndarray
+    names: list
+    observed_index: np.ndarray
+    steps: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+
+
+class EvaluationLayoutCache:
+    """Fast path for streams whose PolicyEvaluation payloads repeat a layout (a policy node publishes the same
+    observed ids every step): per stream, the layout of the last payload ``learn`` was given.
+
+    ``lookup(stream, raw)`` returns (agent_id, observed tuple, steps list[int], mean, std float32 [m, A]) when
+    ``raw`` has the learnt payload's size and structural bytes (see :func:`_evaluation_layout`): any decoder
+    that walks the CDR layout (``decode_policy_evaluation`` here and in ``ros_util``) then takes the same path
+    and reads the same ids at the same offsets, so the result is its result, read with three numpy gathers
+    instead of a struct loop. Otherwise None: decode the payload with the decoder and, if it decoded to one A,
+    ``learn`` it. ``learn`` expects a payload that decoder accepted.
+    """
+
+    def __init__(self):
+        self._layouts: dict = {}
+
+    def learn(self, stream, raw: bytes) -> None:
+        buf = bytes(raw)
+        cols, agent_id, observed, step_off, mean_off, mean_len, _std_off, std_len = layout = _evaluation_layout(buf)
+        lengths = set(mean_len) | set(std_len)
+        if not observed or len(lengths) != 1 or 0 in lengths:
+            self._layouts.pop(stream, None)
+            return
+        action_dim = next(iter(lengths))
+        values = np.arange(4 * action_dim)
+        self._layouts[stream] = (
+            len(buf), cols, np.frombuffer(buf, dtype=np.uint8)[cols].copy(), agent_id, tuple(observed),
+            (np.asarray(step_off)[:, None] + np.arange(8)).reshape(-1),
+            (np.asarray(mean_off)[:, None] + values).reshape(-1),
+            (np.asarray(layout[6])[:, None] + values).reshape(-1), action_dim)
+
+    def lookup(self, stream, raw: bytes):
+        layout = self._layouts.get(stream)
+        if layout is None or len(raw) != layout[0]:
+            return None
+        size, cols, structural, agent_id, observed, step_cols, mean_cols, std_cols, action_dim = layout
+        view = np.frombuffer(raw, dtype=np.uint8)
+        if not np.array_equal(view[cols], structural):
+            return None
+        return (agent_id, observed, view[step_cols].view("<u8").tolist(),
+                view[mean_cols].view("<f4").reshape(-1, action_dim), view[std_cols].view("<f4").reshape(-1, action_dim))
+
+
+#: A group of same-size payloads tries at most this many templates; the rest are decoded one by one.
+_MAX_TEMPLATES = 32
+
+
+def decode_policy_evaluation_columns(raws: Sequence[bytes]) -> PolicyEvaluationColumns | None:
+    """:func:`decode_policy_evaluation` of every payload in ``raws``, as columns (same values; tested).
+
+    Payloads are grouped by size; in a group, a template payload is decoded and every payload whose structural
+    bytes (see :func:`_evaluation_layout`) equal the template's is read at the template's offsets in one numpy
+    gather over the whole group (same path through the decoder, hence the same ids, steps and floats); the
+    others try the next template or are decoded one by one. Returns None when the decodable entries do not all
+    carry mean and std of one common length A (then decode message by message).
+    """
+    n_msgs = len(raws)
+    counts = np.zeros(n_msgs, dtype=np.int64)
+    agent_ids: list = [None] * n_msgs
+    errors: dict[int, CdrError] = {}
+    names: dict[str, int] = {}
+    blocks = []  # (message indices [G], group bytes [G, size], layout)
+    singles = {}  # message index -> entries from decode_policy_evaluation
+    action_dim = None
+    by_size: dict[int, list[int]] = {}
+    for i, raw in enumerate(raws):
+        by_size.setdefault(len(raw), []).append(i)
+    for size, members in by_size.items():
+        if len(members) < 4:  # not worth a template
+            singles.update(dict.fromkeys(members))
+            continue
+        rest = np.asarray(members, dtype=np.intp)
+        arr = np.frombuffer(b"".join(bytes(raws[i]) for i in members), dtype=np.uint8).reshape(len(members), size)
+        rows = np.arange(len(members))
+        for _ in range(_MAX_TEMPLATES):
+            if not rows.size:
+                break
+            template = bytes(raws[rest[rows[0]]])
+            try:
+                decode_policy_evaluation(template)
+            except CdrError:
+                singles[int(rest[rows[0]])] = None
+                rows = rows[1:]
+                continue
+            layout = _evaluation_layout(template)
+            cols = layout[0]
+            tmpl = arr[rows[0], cols]
+            match = (arr[rows[:, None], cols] == tmpl).all(axis=1)
+            lengths = set(layout[5]) | set(layout[7])
+            if layout[2] and (len(lengths) != 1 or (action_dim is not None and lengths != {action_dim})):
+                return None
+            if layout[2]:
+                action_dim = next(iter(lengths))
+            blocks.append((rest[rows[match]], arr[rows[match]], layout))
+            rows = rows[~match]
+        for r in rows.tolist():
+            singles[int(rest[r])] = None
+    for i in singles:
+        try:
+            agent_id, entries = decode_policy_evaluation(raws[i])
+        except CdrError as err:
+            errors[i] = err
+            continue
+        for _o, _s, mean, std in entries:
+            if mean.size != std.size or (action_dim is not None and mean.size != action_dim):
+                return None
+            action_dim = mean.size
+        agent_ids[i] = agent_id
+        counts[i] = len(entries)
+        singles[i] = entries
+    if action_dim is None:
+        action_dim = 1
+    for idx, _arr, layout in blocks:
+        counts[idx] = len(layout[2])
+        agent_id = layout[1]
+        for i in idx.tolist():
+            agent_ids[i] = agent_id
+    offsets = np.zeros(n_msgs + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    total = int(offsets[-1])
+    steps = np.empty(total, dtype=np.uint64)
+    mean = np.empty((total, action_dim), dtype=np.float32)
+    std = np.empty((total, action_dim), dtype=np.float32)
+    observed_index = np.empty(total, dtype=np.int64)
+    for idx, arr, layout in blocks:
+        _cols, _agent, observed, step_off, mean_off, _ml, std_off, _sl = layout
+        m = len(observed)
+        if not m:
+            continue
+        where = offsets[idx][:, None] + np.arange(m)  # [G, m] entry positions
+        step_cols = (np.asarray(step_off)[:, None] + np.arange(8)).reshape(-1)
+        steps[where] = arr[:, step_cols].copy().view("<u8")
+        value_cols = np.arange(4 * action_dim)
+        mean[where] = arr[:, (np.asarray(mean_off)[:, None] + value_cols).reshape(-1)].copy().view(
+            "<f4").reshape(len(idx), m, action_dim)
+        std[where] = arr[:, (np.asarray(std_off)[:, None] + value_cols).reshape(-1)].copy().view(
+            "<f4").reshape(len(idx), m, action_dim)
+        observed_index[where] = np.array([names.setdefault(o, len(names)) for o in observed], dtype=np.int64)
+    for i, entries in singles.items():
+        if entries is None:
+            continue
+        lo = int(offsets[i])
+        for j, (o, step, mu, sd) in enumerate(entries):
+            steps[lo + j] = step
+            mean[lo + j] = mu
+            std[lo + j] = sd
+            observed_index[lo + j] = names.setdefault(o, len(names))
+    return PolicyEvaluationColumns(agent_ids, errors, offsets, list(names), observed_index, steps, mean, std)
+
+
