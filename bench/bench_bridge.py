@@ -30,9 +30,10 @@ def answer(msg, i):
     pubs[i].publish(Action(agent_id=msg.agent_id, step=msg.step, data=[0.0, 0.0]))
 for i in range(n):
     node.create_subscription(Observation, f"/agent_{i}/observation", lambda m, i=i: answer(m, i), qos)
+from rclpy.executors import ExternalShutdownException
 try:
     rclpy.spin(node)
-except KeyboardInterrupt:
+except (KeyboardInterrupt, ExternalShutdownException):
     pass
 '''
 

@@ -1,6 +1,6 @@
 """rosbag2 I/O for snd_monitor without rosbag2: typestore, tolerant reading, writing (rosbags 0.11.9 + mcap).
 
-Pure Python (rosbags, mcap, numpy); never imports rclpy. Facts this follows: /work/shared/reference/ros2.md §5.
+Pure Python (rosbags, mcap, numpy); never imports rclpy. Facts this follows: shared/reference/ros2.md §5.
 
 * Reading: ``BagReader(path)`` opens a rosbag2 directory (``metadata.yaml`` + sqlite3 ``.db3`` or ``.mcap`` files,
   as Jazzy writes them), a bare ``.mcap`` or ``.db3`` file, or a rosbag2 directory whose ``metadata.yaml`` is

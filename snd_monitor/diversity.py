@@ -3,7 +3,7 @@
 numpy (and scipy-free) only; imports nothing from ROS. torch CPU tensors without grad are accepted wherever an
 array is (they go through ``np.asarray``). All computations are in float64.
 
-Conventions (paper = /work/shared/reference/snd_paper.tex, note = snd_reference.md):
+Conventions (paper = shared/reference/snd_paper.tex, note = snd_reference.md):
 
 * A policy's output on one observation is a diagonal Gaussian over the A action dimensions, given by
   ``mean[..., A]`` and ``std[..., A]`` (standard deviations, not variances, not log-stds), in action units.
