@@ -34,6 +34,7 @@ import numpy as np
 import yaml
 
 from sim_bridge import SCENARIOS
+from snd_monitor.ros_util import publish_diagnostics
 
 # Disturbance key -> scenario setter; the scenario attribute of the same name holds the current value.
 DISTURBANCES = {"wind": "set_wind", "goal_spread": "set_goal_spread"}
@@ -206,12 +207,7 @@ class SimBridgeNode:
             depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
         )
         self._Observation, self._Float64, self._String = Observation, Float64, String
-        self._Float64MultiArray, self._UInt32, self._Clock, self._DiagnosticArray = (
-            Float64MultiArray,
-            UInt32,
-            Clock,
-            DiagnosticArray,
-        )
+        self._Float64MultiArray, self._UInt32, self._Clock = Float64MultiArray, UInt32, Clock
         self.obs_pubs = {
             a: node.create_publisher(Observation, f"/{a}/observation", reliable) for a in self.agent_ids
         }
@@ -400,9 +396,7 @@ class SimBridgeNode:
         )
         values = {"step": self.step, "episode": self.episode, "steps_per_s": f"{rate:.2f}", **self.counts}
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
-        arr = self._DiagnosticArray(status=[status])
-        arr.header.stamp = self.node.get_clock().now().to_msg()
-        self.diag_pub.publish(arr)
+        publish_diagnostics(self.node, self.diag_pub, [status])
 
 
 def _dim(label: str, size: int, stride: int):

@@ -173,6 +173,14 @@ class _LinkedPair(Scenario):
     def success(self) -> bool:
         return self._success
 
+    def _finish_step(self, reward: float, passed: bool, contacts: int):
+        """Shared end of _reward_and_done: (rewards [2] = the shared reward, success, info)."""
+        self.passed_ever |= passed
+        self._success = self._goal_reached()
+        info = {"passed": passed, "passed_ever": self.passed_ever, "contacts": contacts,
+                "link_length": self.link_length()}
+        return np.full(2, reward), self._success, info
+
     def _common_state(self) -> dict[str, Any]:
         return {
             "agents": [self._body_state(b) for b in self.agents],
@@ -334,16 +342,7 @@ class JointPassageSize(_LinkedPair):
         r_pos = d[1] if joint_passed else d[0]
         contacts = self._contacts()
         r = float(r_pos + d[2] + self.collision_reward * contacts)
-        passed = bool(np.all(self.positions()[:, 1] > WALL_HALF_T))
-        self.passed_ever |= passed
-        self._success = self._goal_reached()
-        info = {
-            "passed": passed,
-            "passed_ever": self.passed_ever,
-            "contacts": contacts,
-            "link_length": self.link_length(),
-        }
-        return np.full(2, r), self._success, info
+        return self._finish_step(r, bool(np.all(self.positions()[:, 1] > WALL_HALF_T)), contacts)
 
     def state(self) -> dict[str, Any]:
         st = self._common_state()
@@ -503,15 +502,7 @@ class JointPassage(_LinkedPair):
             + (d[3] if rot_passed else d[2])
             + self.collision_reward * contacts
         )
-        self.passed_ever |= rot_passed
-        self._success = self._goal_reached()
-        info = {
-            "passed": rot_passed,
-            "passed_ever": self.passed_ever,
-            "contacts": contacts,
-            "link_length": self.link_length(),
-        }
-        return np.full(2, r), self._success, info
+        return self._finish_step(r, rot_passed, contacts)
 
     def state(self) -> dict[str, Any]:
         st = self._common_state()

@@ -33,6 +33,8 @@ from snd_monitor.ros_util import (
     REPORT_DEPTH,
     declare_typed_parameters,
     latched_qos,
+    lazy_node_factory,
+    publish_diagnostics,
     run_node,
     stream_qos,
 )
@@ -458,7 +460,7 @@ def _make_node_class():
             return total
 
         def _publish_diagnostics(self) -> None:
-            (*_, DiagnosticArray, DiagnosticStatus, KeyValue, _rejected) = self._types
+            (*_, _array, DiagnosticStatus, KeyValue, _rejected) = self._types
             now = time.monotonic()
             period = max(1e-3, now - getattr(self, "_last_diag", now - 1.0))
             self._last_diag = now
@@ -519,23 +521,13 @@ def _make_node_class():
                 st.entries_at_diag = st.entries
                 s.values = [KeyValue(key=k, value=str(v)) for k, v in vals.items()]
                 statuses.append(s)
-            arr = DiagnosticArray()
-            arr.header.stamp = self.get_clock().now().to_msg()
-            arr.status = statuses
-            self.diag_pub.publish(arr)
+            publish_diagnostics(self, self.diag_pub, statuses)
 
     return MonitorNode
 
 
-_NODE_CLASS = None
-
-
-def MonitorNode(**kwargs):  # noqa: N802 - a factory that looks like the class (rclpy imported lazily)
-    """Build the monitor node (kwargs go to rclpy.node.Node: namespace, parameter_overrides, context, ...)."""
-    global _NODE_CLASS
-    if _NODE_CLASS is None:
-        _NODE_CLASS = _make_node_class()
-    return _NODE_CLASS(**kwargs)
+MonitorNode = lazy_node_factory(_make_node_class, "Build the monitor node (kwargs go to rclpy.node.Node: "
+                                 "namespace, parameter_overrides, context, ...).")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,7 +24,15 @@ from functools import partial
 
 import numpy as np
 
-from snd_monitor.ros_util import REPORT_DEPTH, declare_typed_parameters, float32_array, run_node, stream_qos
+from snd_monitor.ros_util import (
+    REPORT_DEPTH,
+    declare_typed_parameters,
+    float32_array,
+    lazy_node_factory,
+    publish_diagnostics,
+    run_node,
+    stream_qos,
+)
 
 AGENT_ID_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
 OBSERVATION_TYPE = "snd_msgs/msg/Observation"
@@ -261,7 +269,7 @@ def _make_node_class():
                 self.evaluated += len(entries)
 
         def _publish_diagnostics(self) -> None:
-            DiagnosticArray, DiagnosticStatus, KeyValue = self._diag
+            _, DiagnosticStatus, KeyValue = self._diag
             status = DiagnosticStatus()
             status.name = f"policy_node: {self.agent_id}"
             status.hardware_id = self.agent_id
@@ -273,23 +281,13 @@ def _make_node_class():
                       "action_dim": self.policy.action_dim}
             values.update({f"rejected_{k}": v for k, v in sorted(self.rejections.items())})
             status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
-            arr = DiagnosticArray()
-            arr.header.stamp = self.get_clock().now().to_msg()
-            arr.status = [status]
-            self.diag_pub.publish(arr)
+            publish_diagnostics(self, self.diag_pub, [status])
 
     return PolicyNode
 
 
-_NODE_CLASS = None
-
-
-def PolicyNode(**kwargs):  # noqa: N802 - a factory that looks like the class (rclpy imported lazily)
-    """Build the policy node (kwargs go to rclpy.node.Node: namespace, parameter_overrides, context, ...)."""
-    global _NODE_CLASS
-    if _NODE_CLASS is None:
-        _NODE_CLASS = _make_node_class()
-    return _NODE_CLASS(**kwargs)
+PolicyNode = lazy_node_factory(_make_node_class, "Build the policy node (kwargs go to rclpy.node.Node: "
+                                 "namespace, parameter_overrides, context, ...).")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -142,3 +142,28 @@ def declare_typed_parameters(node: Any, specs: list[tuple[str, Any, str, str]]) 
             value = list(value)
         values[name] = value
     return values
+
+
+def lazy_node_factory(make_class: Callable[[], type], doc: str) -> Callable[..., Any]:
+    """A function that builds a node of the class ``make_class()`` returns, creating that class on first use, so
+    importing a node module needs no rclpy (the class body subclasses rclpy.node.Node).
+
+    Keyword arguments go to rclpy.node.Node (namespace, parameter_overrides, context, ...)."""
+    made: list[type] = []
+
+    def factory(**kwargs: Any) -> Any:
+        if not made:
+            made.append(make_class())
+        return made[0](**kwargs)
+
+    factory.__doc__ = doc
+    return factory
+
+
+def publish_diagnostics(node: Any, publisher: Any, statuses: list) -> None:
+    """Publish ``statuses`` (diagnostic_msgs/DiagnosticStatus) as one DiagnosticArray stamped with the node's clock."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    arr = DiagnosticArray(status=statuses)
+    arr.header.stamp = node.get_clock().now().to_msg()
+    publisher.publish(arr)
