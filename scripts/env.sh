@@ -15,6 +15,11 @@ if [ -f "$_snd_root/install/setup.bash" ]; then
   # shellcheck disable=SC1091
   . "$_snd_root/install/setup.bash"
 fi
+# There is no `ros2 run` in the wheel set: put the package's executables (policy_node, monitor, sim_bridge,
+# record, analyze, demo, reproduce) on PATH. They stay where `ros2 run snd_monitor <exe>` looks for them.
+case ":$PATH:" in *":$_snd_root/install/snd_monitor/lib/snd_monitor:"*) ;;
+  *) [ -d "$_snd_root/install/snd_monitor/lib/snd_monitor" ] && export PATH="$_snd_root/install/snd_monitor/lib/snd_monitor:$PATH";;
+esac
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 export SND_MONITOR_ROOT="$_snd_root"
 unset _snd_root

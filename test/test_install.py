@@ -67,3 +67,23 @@ def test_node_starts_and_stops_cleanly_on_sigint(name, tmp_path):
         assert "Traceback" not in proc.output(), proc.output()
     finally:
         proc.stop()
+
+
+@pytest.mark.parametrize("preset, expected", [(None, "LOCALHOST"), ("SUBNET", "SUBNET")])
+def test_env_script_gives_a_working_shell_and_respects_the_callers_discovery_range(preset, expected):
+    """`. scripts/env.sh` in a clean bash: rclpy, snd_msgs, snd_monitor and sim_bridge import, the executables are
+    on PATH, and ROS_AUTOMATIC_DISCOVERY_RANGE is LOCALHOST only when the caller had not chosen."""
+    require_workspace()
+    env = {k: v for k, v in ros_env().items()
+           if not k.startswith(("AMENT_", "COLCON_", "CMAKE_", "VIRTUAL_ENV", "PYTHONPATH", "_ROS_WHEELS",
+                                "LD_LIBRARY_PATH"))}
+    env["PATH"] = "/usr/local/bin:/usr/bin:/bin"
+    env.pop("ROS_AUTOMATIC_DISCOVERY_RANGE", None)
+    if preset:
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = preset
+    script = (". scripts/env.sh && python -c 'import rclpy, snd_msgs.msg, snd_monitor, sim_bridge' && "
+              "command -v monitor && echo range=$ROS_AUTOMATIC_DISCOVERY_RANGE")
+    out = subprocess.run(["bash", "-c", script], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "install/snd_monitor/lib/snd_monitor/monitor" in out.stdout
+    assert f"range={expected}" in out.stdout
