@@ -1,4 +1,6 @@
-"""`demo --duration 20` exits 0, leaves a bag, a CSV with rows and the figures, and kills every process it started."""
+"""`demo --duration 20` exits 0, leaves a bag, a CSV with rows and the figures, and kills every process it started.
+
+(A 40-step window, so that a slow machine still has windows that lie wholly in the merged-goal phase.)"""
 
 from __future__ import annotations
 
@@ -26,8 +28,8 @@ def processes_mentioning(text: str) -> list[str]:
 def test_demo_runs_records_analyses_and_leaves_no_process(tmp_path):
     require_workspace()
     out = tmp_path / "demo_out"
-    run = subprocess.run([str(executable("demo")), "--duration", "20", "--out", str(out)], env=ros_env(),
-                         capture_output=True, text=True, timeout=240)
+    run = subprocess.run([str(executable("demo")), "--duration", "20", "--window", "40", "--out", str(out)],
+                         env=ros_env(), capture_output=True, text=True, timeout=240)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert (out / "bag" / "metadata.yaml").is_file(), "the bag was not closed (no metadata.yaml)"
     with open(out / "analysis" / "snd.csv") as f:
