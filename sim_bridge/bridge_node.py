@@ -34,7 +34,7 @@ import numpy as np
 import yaml
 
 from sim_bridge import SCENARIOS
-from snd_monitor.ros_util import publish_diagnostics
+from snd_monitor.ros_util import declare_typed_parameters, latched_qos, publish_diagnostics, stream_qos
 
 # Disturbance key -> scenario setter; the scenario attribute of the same name holds the current value.
 DISTURBANCES = {"wind": "set_wind", "goal_spread": "set_goal_spread"}
@@ -138,9 +138,9 @@ class SimBridgeNode:
 
     def __init__(self):
         from diagnostic_msgs.msg import DiagnosticArray
-        from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+        from rcl_interfaces.msg import SetParametersResult
         from rclpy.node import Node
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from rclpy.qos import QoSProfile
         from rosgraph_msgs.msg import Clock
         from snd_msgs.msg import Action, Observation
         from std_msgs.msg import Float64, Float64MultiArray, String, UInt32
@@ -148,31 +148,27 @@ class SimBridgeNode:
 
         self._SetParametersResult = SetParametersResult
         self.node = node = Node("sim_bridge")
-        p = node.declare_parameter
-        d = ParameterDescriptor
-        self.scenario_name = p("scenario", "wind_flocking", d(description="scenario name")).value
-        scenario_args = p("scenario_args", "", d(description="YAML mapping of scenario kwargs")).value
-        self.seed = int(p("seed", 0, d(description="seed of the scenario RNG")).value)
-        self.mode = p("mode", "lockstep", d(description="lockstep | realtime")).value
-        self.rate = float(
-            p("rate", 20.0, d(description="step rate cap (lockstep) or rate (realtime), Hz")).value
-        )
-        self.action_timeout = float(
-            p("action_timeout", 0.5, d(description="lockstep wait for actions, s")).value
-        )
-        obs_noise = float(p("obs_noise", 0.0, d(description="uniform observation noise half-width")).value)
-        schedule_text = p("disturbance_schedule", "", d(description="STEP:wind=VALUE; ...")).value
-        self.max_total_steps = int(
-            p("max_total_steps", 0, d(description="stop stepping after this many steps (0 = never)")).value
-        )
-        self.frame_id = p("frame_id", "world", d(description="frame of the markers")).value
-        self.min_observers = int(p("min_observation_subscribers", 1, d(
-            description="lockstep: matched subscribers each observation topic needs before step 0")).value)
-        wind0 = p(
-            "wind",
-            -1.0,
-            d(description="wind strength m/s^2 (wind_flocking); settable live; -1 = scenario default"),
-        ).value
+        prm = declare_typed_parameters(node, [
+            ("scenario", "wind_flocking", "string", "scenario name"),
+            ("scenario_args", "", "string", "YAML mapping of scenario kwargs"),
+            ("seed", 0, "int", "seed of the scenario RNG"),
+            ("mode", "lockstep", "string", "lockstep | realtime"),
+            ("rate", 20.0, "double", "step rate cap (lockstep) or rate (realtime), Hz"),
+            ("action_timeout", 0.5, "double", "lockstep wait for actions, s"),
+            ("obs_noise", 0.0, "double", "uniform observation noise half-width"),
+            ("disturbance_schedule", "", "string", "STEP:KEY=VALUE; ... (keys wind, goal_spread)"),
+            ("max_total_steps", 0, "int", "stop stepping after this many steps (0 = never)"),
+            ("frame_id", "world", "string", "frame of the markers"),
+            ("min_observation_subscribers", 1, "int",
+             "lockstep: matched subscribers each observation topic needs before step 0"),
+            ("wind", -1.0, "double", "wind strength m/s^2 (wind_flocking); settable live; -1 = scenario default"),
+        ])
+        self.scenario_name, self.seed, self.mode = prm["scenario"], prm["seed"], prm["mode"]
+        self.rate, self.action_timeout = prm["rate"], prm["action_timeout"]
+        self.max_total_steps, self.frame_id = prm["max_total_steps"], prm["frame_id"]
+        self.min_observers = prm["min_observation_subscribers"]
+        scenario_args, obs_noise, schedule_text, wind0 = (
+            prm["scenario_args"], prm["obs_noise"], prm["disturbance_schedule"], prm["wind"])
 
         if self.mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {self.mode!r}")
@@ -202,10 +198,7 @@ class SimBridgeNode:
         self._status_t0, self._status_steps = time.monotonic(), 0
         self._last_markers = 0.0
 
-        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        latched = QoSProfile(
-            depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
-        )
+        reliable, latched = stream_qos(), latched_qos()
         self._Observation, self._Float64, self._String = Observation, Float64, String
         self._Float64MultiArray, self._UInt32, self._Clock = Float64MultiArray, UInt32, Clock
         self.obs_pubs = {

@@ -128,6 +128,7 @@ def test_realtime_mode_holds_the_last_action_and_applies_live_wind(tmp_path, rcl
 @pytest.mark.parametrize("params, message", [
     (["-p", "scenario:=warehouse"], "scenario 'warehouse' unknown"),
     (["-p", "mode:=turbo"], "mode must be"),
+    (["-p", "rate:=abc"], "parameter 'rate' must be double"),
     (["-p", "disturbance_schedule:=10:gravity=3"], "unknown key 'gravity'"),
     (["-p", "scenario:=rowing", "-p", "disturbance_schedule:=10:wind=3"], "has no wind"),
     (["-p", "scenario:=navigation", "-p", "wind:=2.0"], "has no wind"),
