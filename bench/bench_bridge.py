@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from snd_monitor.ros_util import package_executable
+
 HERE = Path(__file__).resolve().parent
 MEASURE_S = 6.0
 RESPONDER = r'''
@@ -57,7 +59,7 @@ def lockstep_steps_per_s(n: int) -> float:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from snd_msgs.msg import Observation
 
-    exe = Path(os.environ["SND_BENCH_PREFIX"]) / "lib" / "snd_monitor" / "sim_bridge"
+    exe = package_executable("sim_bridge")
     responder = subprocess.Popen([sys.executable, "-c", RESPONDER, str(n)], start_new_session=True)
     bridge = subprocess.Popen([str(exe), "--ros-args", "-p", "scenario:=navigation",
                                "-p", f"scenario_args:=\"{{n_agents: {n}, max_steps: 1000000000}}\"",
@@ -94,10 +96,7 @@ def lockstep_steps_per_s(n: int) -> float:
 
 
 def main() -> int:
-    from ament_index_python.packages import get_package_prefix
-
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    os.environ["SND_BENCH_PREFIX"] = get_package_prefix("snd_monitor")
     print("sim_bridge lockstep over DDS (responder answers at once) vs the same navigation scenario headless")
     print(f"{'agents':>6} {'headless steps/s':>17} {'lockstep steps/s':>17} {'ratio':>7}")
     rows = []

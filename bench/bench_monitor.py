@@ -22,7 +22,6 @@ import sys
 import threading
 import time
 from datetime import UTC, datetime
-from pathlib import Path
 
 import numpy as np
 
@@ -197,9 +196,9 @@ class Bench:
 
 
 def installed_monitor() -> str:
-    from ament_index_python.packages import get_package_prefix
+    from snd_monitor.ros_util import package_executable
 
-    return str(Path(get_package_prefix("snd_monitor")) / "lib" / "snd_monitor" / "monitor")
+    return package_executable("monitor")
 
 
 def stop(proc) -> None:

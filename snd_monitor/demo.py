@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from snd_monitor.ros_util import package_executable
+
 SPARK = "▁▂▃▄▅▆▇█"
 
 # Per scenario: kwargs, a disturbance schedule as (fraction of the run, wind) and the monitor window (steps).
@@ -48,13 +50,6 @@ def sparkline(values, width: int = 48) -> str:
     lo, hi = min(vals), max(vals)
     span = hi - lo or 1.0
     return "".join(SPARK[min(len(SPARK) - 1, int((v - lo) / span * (len(SPARK) - 1) + 0.5))] for v in vals)
-
-
-def package_executable(name: str) -> str:
-    """Installed executable, found like `ros2 run` does (ament index prefix + lib/snd_monitor/)."""
-    from ament_index_python.packages import get_package_prefix
-
-    return str(Path(get_package_prefix("snd_monitor")) / "lib" / "snd_monitor" / name)
 
 
 class Team:

@@ -167,3 +167,13 @@ def publish_diagnostics(node: Any, publisher: Any, statuses: list) -> None:
     arr = DiagnosticArray(status=statuses)
     arr.header.stamp = node.get_clock().now().to_msg()
     publisher.publish(arr)
+
+
+def package_executable(name: str) -> str:
+    """Path of an installed snd_monitor executable, found the way `ros2 run` finds it (ament index prefix +
+    lib/snd_monitor/)."""
+    from pathlib import Path
+
+    from ament_index_python.packages import get_package_prefix
+
+    return str(Path(get_package_prefix("snd_monitor")) / "lib" / "snd_monitor" / name)

@@ -35,9 +35,9 @@ def ros_env(**extra: str) -> dict[str, str]:
 
 def executable(name: str) -> Path:
     """Path of an installed executable found the way `ros2 run` finds it: ament index prefix + lib/<pkg>/."""
-    from ament_index_python.packages import get_package_prefix
+    from snd_monitor.ros_util import package_executable
 
-    path = Path(get_package_prefix("snd_monitor")) / "lib" / "snd_monitor" / name
+    path = Path(package_executable(name))
     if not (path.is_file() and os.access(path, os.X_OK)):
         pytest.fail(f"executable {path} missing or not executable")
     return path
