@@ -587,8 +587,11 @@ def _recompute(items: Sequence[TimedSample], live: dict, config: Config) -> dict
 
 def compare_live(result: BagResult, config: Config) -> dict:
     """Recompute every recorded SystemDiversity window and fill ``result.live[*]['recomputed']``; returns the
-    summary: the largest differences over the messages whose sample set was reproduced (same count), and how
-    many could not be reproduced."""
+    summary. ``compared`` and the ``max_abs_diff_*`` values cover the reports whose sample set is known exactly
+    (every sample of the step range had completed: sample_set "all"). A report made while part of its range was
+    still incomplete held the samples completed by then *in the monitor's arrival order*, which a recording
+    (the recorder's order) cannot always reproduce: those are matched by count ("before_report",
+    "first_to_complete") and summarised apart (``guessed``, ``max_abs_diff_snd_guessed``)."""
     if not result.live:
         return {}
     episodes = _episodes(result.samples)
@@ -596,7 +599,8 @@ def compare_live(result: BagResult, config: Config) -> dict:
     steps = {ep: np.array([ts.sample.step for ts in items]) for ep, items in episodes.items()}
     cache: dict[tuple, dict] = {}  # the 'all samples in range' recomputation per distinct window
     worst = {"snd": 0.0, "hse": 0.0, "matrix": 0.0}
-    compared = mismatched_samples = unmatched = 0
+    compared = guessed = mismatched_samples = unmatched = 0
+    worst_guessed = 0.0
     for live in result.live:
         candidates = [ep for ep, t in starts.items() if t <= live["t_ns"]] or list(episodes)[:1]
         if not candidates:
@@ -633,15 +637,20 @@ def compare_live(result: BagResult, config: Config) -> dict:
         if rec["samples"] == 0 or not math.isfinite(rec["snd"]):
             unmatched += 1
             continue
+        if rec["sample_set"] != "all":
+            guessed += 1
+            worst_guessed = max(worst_guessed, abs(rec["snd"] - live["snd"]))
+            continue
         compared += 1
         worst["snd"] = max(worst["snd"], abs(rec["snd"] - live["snd"]))
         if math.isfinite(live["hse"]) and math.isfinite(rec["hse"]):
             worst["hse"] = max(worst["hse"], abs(rec["hse"] - live["hse"]))
         if live["matrix"] is not None and rec["agent_ids"] == live["agent_ids"]:
             worst["matrix"] = max(worst["matrix"], float(np.nanmax(np.abs(rec["matrix"] - live["matrix"]))))
-    return {"messages": len(result.live), "compared": compared, "sample_count_mismatches": mismatched_samples,
-            "not_recomputable": unmatched, "max_abs_diff_snd": worst["snd"], "max_abs_diff_hse": worst["hse"],
-            "max_abs_diff_matrix": worst["matrix"]}
+    return {"messages": len(result.live), "compared": compared, "guessed": guessed,
+            "sample_count_mismatches": mismatched_samples, "not_recomputable": unmatched,
+            "max_abs_diff_snd": worst["snd"], "max_abs_diff_hse": worst["hse"], "max_abs_diff_matrix": worst["matrix"],
+            "max_abs_diff_snd_guessed": worst_guessed}
 
 
 def finish(result: BagResult, config: Config) -> BagResult:

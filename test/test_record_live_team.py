@@ -104,14 +104,17 @@ def test_analyzer_reproduces_live_snd_to_1e9(live_run):
     assert len(rows) == live["messages"] >= 3
     reproduced = [r for r in rows if r["live_samples"] == r["recomputed_samples"]]
     assert len(reproduced) >= 0.8 * len(rows), rows
-    for r in reproduced:
+    # exactly known sample sets (every sample of the range complete); count-matched guesses are not evidence
+    exact = [r for r in reproduced if r["sample_set"] == "all"]
+    assert len(exact) == live["compared"] >= 3, rows
+    for r in exact:
         assert abs(float(r["live_snd"]) - float(r["recomputed_snd"])) <= 1e-9, r
         assert abs(float(r["live_hse"]) - float(r["recomputed_hse"])) <= 1e-9, r
     assert live["max_abs_diff_snd"] <= 1e-9 and live["max_abs_diff_matrix"] <= 1e-9, live
     # the windowed CSV rows that cover the same step range as a live report carry the same value
     csv_rows = {(r["first_step"], r["last_step"], r["samples"]): float(r["snd"]) for r in _rows(out / "snd.csv")}
     same = [(csv_rows[(r["first_step"], r["last_step"], r["live_samples"])], float(r["live_snd"]))
-            for r in reproduced if (r["first_step"], r["last_step"], r["live_samples"]) in csv_rows]
+            for r in exact if (r["first_step"], r["last_step"], r["live_samples"]) in csv_rows]
     assert same, "no snd.csv window coincides with a live report"
     for ours, theirs in same:
         assert abs(ours - theirs) <= 1e-9
