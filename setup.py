@@ -9,13 +9,13 @@ PACKAGE = "snd_monitor"
 
 # executable name -> module:function. One place for the list; test/test_install.py checks each is installed.
 EXECUTABLES = {
-    "policy_node": "snd_monitor.policy_node:main",
-    "monitor": "snd_monitor.monitor_node:main",
+    "policy_node": "snd_monitor.nodes.policy_node:main",
+    "monitor": "snd_monitor.nodes.monitor_node:main",
     "sim_bridge": "sim_bridge.bridge_node:main",
-    "analyze": "snd_monitor.analyze:main",
-    "record": "snd_monitor.record:main",
-    "demo": "snd_monitor.demo:main",
-    "reproduce": "snd_monitor.reproduce:main",
+    "analyze": "snd_monitor.tools.analyze:main",
+    "record": "snd_monitor.io.record:main",
+    "demo": "snd_monitor.tools.demo:main",
+    "reproduce": "snd_monitor.tools.reproduce:main",
 }
 
 setup(

@@ -30,7 +30,7 @@ ACTION_DIM = 2
 
 def write_bag(path: Path) -> int:
     """Generate the bag with rosbags (serialised once per message); returns the message count."""
-    from snd_monitor.bag import POLICY_EVALUATION, BagWriter
+    from snd_monitor.io.bag import POLICY_EVALUATION, BagWriter
 
     agents = [f"agent_{i}" for i in range(N_AGENTS)]
     rng = np.random.default_rng(0)
@@ -59,9 +59,9 @@ def write_bag(path: Path) -> int:
 def main() -> int:
     from rosbags.highlevel import AnyReader
 
-    from snd_monitor import analyze
-    from snd_monitor.bag import BagReader
-    from snd_monitor.cdr import decode_policy_evaluation
+    from snd_monitor.tools import analyze
+    from snd_monitor.io.bag import BagReader
+    from snd_monitor.io.cdr import decode_policy_evaluation
 
     with tempfile.TemporaryDirectory(prefix="bench_analyze_") as tmp:
         bag = Path(tmp) / "bench"
@@ -87,8 +87,8 @@ def main() -> int:
         t_decode = time.perf_counter() - t0
 
         # what the analysis does on a clean bag: read, column decode, one vectorised join (add_clean)
-        from snd_monitor.cdr import decode_policy_evaluation_columns
-        from snd_monitor.sampling import Rejected, SampleAssembler
+        from snd_monitor.io.cdr import decode_policy_evaluation_columns
+        from snd_monitor.core.sampling import Rejected, SampleAssembler
 
         t0 = time.perf_counter()
         with BagReader(bag) as reader:

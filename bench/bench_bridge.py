@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from snd_monitor.ros_util import package_executable
+from snd_monitor.nodes.ros_util import package_executable
 
 HERE = Path(__file__).resolve().parent
 MEASURE_S = 6.0

@@ -42,7 +42,7 @@ def bare_subscriber(n: int) -> int:
     from rclpy.executors import SingleThreadedExecutor
     from snd_msgs.msg import PolicyEvaluation
 
-    from snd_monitor.ros_util import stream_qos
+    from snd_monitor.nodes.ros_util import stream_qos
 
     rclpy.init()
     node = rclpy.create_node("bench_bare_subscriber")
@@ -85,7 +85,7 @@ class Bench:
         from rclpy.executors import SingleThreadedExecutor
         from snd_msgs.msg import ActionDistribution, PolicyEvaluation, SystemDiversity
 
-        from snd_monitor.ros_util import float32_array, stream_qos
+        from snd_monitor.nodes.ros_util import float32_array, stream_qos
 
         rclpy.init()
         self.node = rclpy.create_node("bench_monitor_driver")
@@ -196,7 +196,7 @@ class Bench:
 
 
 def installed_monitor() -> str:
-    from snd_monitor.ros_util import package_executable
+    from snd_monitor.nodes.ros_util import package_executable
 
     return package_executable("monitor")
 

@@ -34,7 +34,7 @@ import numpy as np
 import yaml
 
 from sim_bridge import SCENARIOS
-from snd_monitor.ros_util import declare_typed_parameters, latched_qos, publish_diagnostics, stream_qos
+from snd_monitor.nodes.ros_util import declare_typed_parameters, latched_qos, publish_diagnostics, stream_qos
 
 # Disturbance key -> scenario setter; the scenario attribute of the same name holds the current value.
 DISTURBANCES = {"wind": "set_wind", "goal_spread": "set_goal_spread"}
@@ -399,7 +399,7 @@ def _dim(label: str, size: int, stride: int):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from snd_monitor.ros_util import run_node
+    from snd_monitor.nodes.ros_util import run_node
 
     holder: dict[str, SimBridgeNode] = {}
 

@@ -35,7 +35,7 @@ def ros_env(**extra: str) -> dict[str, str]:
 
 def executable(name: str) -> Path:
     """Path of an installed executable found the way `ros2 run` finds it: ament index prefix + lib/<pkg>/."""
-    from snd_monitor.ros_util import package_executable
+    from snd_monitor.nodes.ros_util import package_executable
 
     path = Path(package_executable(name))
     if not (path.is_file() and os.access(path, os.X_OK)):
@@ -164,11 +164,11 @@ def rebuild_from_evaluations(evaluations: dict, report, metric: str | None = Non
     ``evaluations`` maps (policy_id, observed_agent_id, step) -> (mean float32[A], std float32[A]) as seen on
     the policy_evaluation topics. Samples = every observation key with a step in [first_step, last_step] on
     which every policy of ``report.agent_ids`` reported; rows in report.agent_ids order; float32 -> float64.
-    Returns (matrix [n, n], number of samples) from snd_monitor.diversity.behavioral_distance_matrix.
+    Returns (matrix [n, n], number of samples) from snd_monitor.core.diversity.behavioral_distance_matrix.
     """
     import numpy as np
 
-    from snd_monitor.diversity import behavioral_distance_matrix
+    from snd_monitor.core.diversity import behavioral_distance_matrix
 
     ids = list(report.agent_ids)
     keys = sorted({(k, s) for (_p, k, s) in evaluations if report.first_step <= s <= report.last_step})
@@ -186,7 +186,7 @@ def assert_report_matches(evaluations: dict, report, tol: float = 1e-9) -> None:
     """/snd report == diversity on the same samples: sample count exact, matrix and SND to ``tol``."""
     import numpy as np
 
-    from snd_monitor.diversity import snd
+    from snd_monitor.core.diversity import snd
 
     matrix, count = rebuild_from_evaluations(evaluations, report)
     assert count == report.samples, f"report covers {report.samples} samples, the evaluations give {count}"

@@ -18,8 +18,8 @@ sys.path.insert(0, str(Path(__file__).parent / "peers"))
 
 from bag_synth import ClosedFormPolicy, make_torchscript_policy, write_team_bag  # noqa: E402
 
-from snd_monitor.analyze import CSV_COLUMNS, main  # noqa: E402
-from snd_monitor.diversity import behavioral_distance_matrix, snd  # noqa: E402
+from snd_monitor.tools.analyze import CSV_COLUMNS, main  # noqa: E402
+from snd_monitor.core.diversity import behavioral_distance_matrix, snd  # noqa: E402
 
 W, S = 40, 10
 
@@ -134,7 +134,7 @@ def test_sqlite3_and_mcap_give_identical_csvs(bags):
 
 def test_central_mode_equals_policy_evaluation_path(tmp_path):
     policies = {f"agent_{i}": make_torchscript_policy(tmp_path / f"agent_{i}.pt", seed=i) for i in range(3)}
-    from snd_monitor.policy import load_policy
+    from snd_monitor.core.policy import load_policy
 
     loaded = {a: load_policy(p) for a, p in policies.items()}
     write_team_bag(tmp_path / "pe", "mcap", n_agents=3, steps=80, policies=loaded)
@@ -232,14 +232,14 @@ def test_python_dash_m_entry_point(analysed, tmp_path):
     src = dest.parent / "mcap" / "team"
     copy = tmp_path / "team"
     shutil.copytree(src, copy)
-    res = subprocess.run([sys.executable, "-m", "snd_monitor.analyze", str(copy), "--out", str(tmp_path / "o"),
+    res = subprocess.run([sys.executable, "-m", "snd_monitor.tools.analyze", str(copy), "--out", str(tmp_path / "o"),
                           "-w", str(W), "-s", str(S), "--no-progress"], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert "SND" in res.stdout and (tmp_path / "o" / "snd.csv").read_bytes() == (dest / "snd.csv").read_bytes()
 
 
 def test_analysis_modules_do_not_import_rclpy():
-    code = ("import sys, snd_monitor.analyze, snd_monitor.bag, snd_monitor.plots; "
+    code = ("import sys, snd_monitor.tools.analyze, snd_monitor.io.bag, snd_monitor.tools.plots; "
             "print(any(m == 'rclpy' or m.startswith('rclpy.') for m in sys.modules))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and res.stdout.strip() == "False", res.stdout + res.stderr
@@ -253,8 +253,8 @@ def test_vectorised_join_gives_the_outputs_of_the_per_entry_path(bags, tmp_path,
     """A clean bag (vectorised column decode + SampleAssembler.add_clean) and the fixture bag with a NaN entry
     and an undecodable message (add_clean declines): snd.csv, summary.json and live_vs_recomputed.csv are
     byte-identical to the per-entry join on the columns and to the message-by-message decode."""
-    from snd_monitor import analyze
-    from snd_monitor.sampling import SampleAssembler
+    from snd_monitor.tools import analyze
+    from snd_monitor.core.sampling import SampleAssembler
 
     clean = tmp_path / "clean"
     write_team_bag(clean, "mcap", n_agents=4, steps=230, with_snd=True, wind_at=120, window=W, stride=S)

@@ -1,4 +1,4 @@
-"""snd_monitor.bag: typestore (bag definitions first, shipped snd_msgs fallback), tolerant reading of sqlite3 /
+"""snd_monitor.io.bag: typestore (bag definitions first, shipped snd_msgs fallback), tolerant reading of sqlite3 /
 mcap / bare .mcap / damaged bags, the numpy PolicyEvaluation decoder against rosbags, writing v9 bags."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ sys.path.insert(0, str(Path(__file__).parent / "peers"))
 
 from bag_synth import write_team_bag  # noqa: E402
 
-from snd_monitor.bag import (  # noqa: E402
+from snd_monitor.io.bag import (  # noqa: E402
     POLICY_EVALUATION,
     BagError,
     BagReader,
@@ -24,7 +24,7 @@ from snd_monitor.bag import (  # noqa: E402
     shipped_msg_definitions,
     snd_typestore,
 )
-from snd_monitor.cdr import CdrError, decode_policy_evaluation, decode_policy_evaluation_columns  # noqa: E402
+from snd_monitor.io.cdr import CdrError, decode_policy_evaluation, decode_policy_evaluation_columns  # noqa: E402
 
 
 def _pe(ts, agent_id, dists, frame=""):

@@ -1,4 +1,4 @@
-"""Tests of the pure metric core (snd_monitor.diversity): distances, matrix, SND, HSE, contributions, checks.
+"""Tests of the pure metric core (snd_monitor.core.diversity): distances, matrix, SND, HSE, contributions, checks.
 
 Every formula is checked against an independent computation: POT / scipy for W2, numerical integration and
 general-covariance matrix formulas for the divergences, scipy's hierarchical clustering for HSE, and the
@@ -25,8 +25,8 @@ from scipy.spatial.distance import squareform
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # plain `.venv/bin/pytest` runs (no -m)
 
-from snd_monitor import diversity as dv  # noqa: E402
-from snd_monitor.diversity import (  # noqa: E402
+from snd_monitor.core import diversity as dv  # noqa: E402
+from snd_monitor.core.diversity import (  # noqa: E402
     DIVERGENCE_STD_FLOOR,
     METRICS,
     agent_contributions,

@@ -18,7 +18,7 @@ def test_every_message_type_round_trips_between_processes(tmp_path):
     require_workspace()
     from msg_roundtrip_peer import sample_messages
 
-    from snd_monitor.ros_util import message_to_dict
+    from snd_monitor.nodes.ros_util import message_to_dict
 
     expected = {k: message_to_dict(m) for k, m in sample_messages().items()}
     pub = Proc([sys.executable, PEER, "pub"], log=tmp_path / "pub.log")
@@ -45,7 +45,7 @@ def test_round_trip_detects_a_changed_field():
     require_workspace()
     from msg_roundtrip_peer import sample_messages
 
-    from snd_monitor.ros_util import message_to_dict
+    from snd_monitor.nodes.ros_util import message_to_dict
 
     a = message_to_dict(sample_messages()["PolicyEvaluation"])
     b = sample_messages()["PolicyEvaluation"]

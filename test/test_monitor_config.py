@@ -30,8 +30,8 @@ def test_config_files_set_declared_parameters(tmp_path, yaml_name, factory):
     import rclpy
     from rclpy.parameter import Parameter
 
-    from snd_monitor.monitor_node import MonitorNode
-    from snd_monitor.policy_node import PolicyNode
+    from snd_monitor.nodes.monitor_node import MonitorNode
+    from snd_monitor.nodes.policy_node import PolicyNode
 
     path = REPO / "config" / yaml_name
     values = yaml.safe_load(path.read_text())["/**"]["ros__parameters"]

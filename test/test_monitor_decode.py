@@ -12,7 +12,7 @@ pytestmark = pytest.mark.ros
 def make(agent_id, entries, frame_id=""):
     from snd_msgs.msg import ActionDistribution, PolicyEvaluation
 
-    from snd_monitor.ros_util import float32_array
+    from snd_monitor.nodes.ros_util import float32_array
 
     msg = PolicyEvaluation(agent_id=agent_id)
     msg.header.frame_id = frame_id
@@ -28,7 +28,7 @@ def test_uniform_batches_decode_exactly(frame_id, ids):
     require_workspace()
     from rclpy.serialization import serialize_message
 
-    from snd_monitor.cdr import decode_policy_evaluation_batch as decode_policy_evaluation
+    from snd_monitor.io.cdr import decode_policy_evaluation_batch as decode_policy_evaluation
 
     rng = np.random.default_rng(len(ids))
     entries = [(o, int(rng.integers(0, 2**40)), rng.normal(size=3), rng.uniform(size=3)) for o in ids]
@@ -43,7 +43,7 @@ def test_ragged_empty_and_broken_payloads():
     require_workspace()
     from rclpy.serialization import serialize_message
 
-    from snd_monitor.cdr import decode_policy_evaluation_batch as decode_policy_evaluation
+    from snd_monitor.io.cdr import decode_policy_evaluation_batch as decode_policy_evaluation
 
     entries = [("a", 1, [1.0, 2.0], [0.5, 0.5]), ("b", 2, [1.0, 2.0, 3.0], [0.1]), ("c", 3, [], [])]
     raw = serialize_message(make("r", entries))
@@ -67,8 +67,8 @@ def test_layout_cache_reads_what_the_decoder_reads():
     require_workspace()
     from rclpy.serialization import serialize_message
 
-    from snd_monitor.cdr import EvaluationLayoutCache
-    from snd_monitor.cdr import decode_policy_evaluation_batch as decode_policy_evaluation
+    from snd_monitor.io.cdr import EvaluationLayoutCache
+    from snd_monitor.io.cdr import decode_policy_evaluation_batch as decode_policy_evaluation
 
     rng = np.random.default_rng(7)
     cache = EvaluationLayoutCache()

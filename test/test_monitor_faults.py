@@ -1,7 +1,7 @@
 """Bad input and faults, each against a live monitor over real DDS (in-process, scripted policy publishers).
 
 Every test publishes a known set of good evaluations plus the fault, then checks that /snd equals
-snd_monitor.diversity on the good samples only (1e-9) and that /diagnostics counts the rejection by reason.
+snd_monitor.core.diversity on the good samples only (1e-9) and that /diagnostics counts the rejection by reason.
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ class ScriptedTeam:
         from rclpy.parameter import Parameter
         from snd_msgs.msg import ActionDistribution, PolicyEvaluation, SystemDiversity
 
-        from snd_monitor.monitor_node import MonitorNode
-        from snd_monitor.ros_util import float32_array, stream_qos
+        from snd_monitor.nodes.monitor_node import MonitorNode
+        from snd_monitor.nodes.ros_util import float32_array, stream_qos
 
         self.session = session
         self.agents = [f"{tag}_a{i}" for i in range(n)]

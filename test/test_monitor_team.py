@@ -2,7 +2,7 @@
 
 The test publishes observations, records every PolicyEvaluation and every /snd report, and checks:
 the evaluations are the known policies on the published observations (own and teammates'), and /snd equals
-snd_monitor.diversity on the same samples (matrix entry by entry and SND to 1e-9).
+snd_monitor.core.diversity on the same samples (matrix entry by entry and SND to 1e-9).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ class Driver:
         from snd_msgs.msg import Action, Observation, PolicyEvaluation, SystemDiversity
         from std_msgs.msg import Float64, Float64MultiArray
 
-        from snd_monitor.ros_util import float32_array, latched_qos, stream_qos
+        from snd_monitor.nodes.ros_util import float32_array, latched_qos, stream_qos
 
         self.node = session.add(Node("test_driver"))
         self.agents = agents
@@ -78,8 +78,8 @@ def test_four_policy_nodes_and_monitor_match_diversity_on_the_same_samples(tmp_p
     require_workspace()
     from rclpy.parameter import Parameter
 
-    from snd_monitor.monitor_node import MonitorNode
-    from snd_monitor.policy_node import PolicyNode
+    from snd_monitor.nodes.monitor_node import MonitorNode
+    from snd_monitor.nodes.policy_node import PolicyNode
 
     session = RosSession()
     try:

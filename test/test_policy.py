@@ -1,4 +1,4 @@
-"""Policy contract and loading (snd_monitor.policy): TorchScript, weights-only MLP checkpoint + architecture.
+"""Policy contract and loading (snd_monitor.core.policy): TorchScript, weights-only MLP checkpoint + architecture.
 
 Outputs are checked against independent numpy computations of the same networks.
 """
@@ -13,7 +13,7 @@ import pytest
 import torch
 import yaml
 
-from snd_monitor.policy import Policy, load_policy
+from snd_monitor.core.policy import Policy, load_policy
 
 
 class AffineGaussian(torch.nn.Module):

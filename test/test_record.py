@@ -23,7 +23,7 @@ def test_record_regex_sqlite_and_all_mcap(tmp_path):
     require_workspace()
     from bag_team_peer import observation_values
 
-    from snd_monitor.bag import BagReader
+    from snd_monitor.io.bag import BagReader
 
     regex_bag, all_bag = tmp_path / "regex", tmp_path / "all"
     rec_regex = Proc([executable("record"), "-o", regex_bag, "--storage", "sqlite3", "-e", "/agent_.*/observation",

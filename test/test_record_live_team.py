@@ -78,7 +78,7 @@ def live_run(tmp_path_factory):
 
 def test_recorded_bag_is_complete_rosbag2(live_run):
     _tmp, bag, _policies, log = live_run
-    from snd_monitor.bag import BagReader
+    from snd_monitor.io.bag import BagReader
 
     meta = (bag / "metadata.yaml").read_text()
     assert "version: 9" in meta and "storage_identifier: mcap" in meta, meta
@@ -125,7 +125,7 @@ def test_analyzer_reproduces_live_snd_to_1e9(live_run):
 
 def test_central_mode_equals_policy_evaluation_path(live_run):
     tmp, bag, policies, _log = live_run
-    from snd_monitor.bag import OBSERVATION, BagReader, BagWriter
+    from snd_monitor.io.bag import OBSERVATION, BagReader, BagWriter
 
     obs_only = tmp / "obs_only"
     with BagReader(bag) as reader, BagWriter(obs_only, storage="mcap") as writer:
@@ -155,7 +155,7 @@ def test_central_mode_equals_policy_evaluation_path(live_run):
 
 def test_sqlite3_copy_of_the_live_bag_gives_identical_csv(live_run):
     tmp, bag, _policies, _log = live_run
-    from snd_monitor.bag import BagReader, BagWriter
+    from snd_monitor.io.bag import BagReader, BagWriter
 
     copy = tmp / "sqlite" / "run"  # same bag name, so the bag column matches too
     copy.parent.mkdir()

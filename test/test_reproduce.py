@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from snd_monitor import reproduce
+from snd_monitor.tools import reproduce
 
 
 def test_reduced_reproduction_shows_both_shapes(tmp_path):

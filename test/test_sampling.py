@@ -1,4 +1,4 @@
-"""SampleAssembler (snd_monitor.sampling): exact joins, rejection reasons, expiry, resets, team changes."""
+"""SampleAssembler (snd_monitor.core.sampling): exact joins, rejection reasons, expiry, resets, team changes."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from snd_monitor.sampling import REASONS, Rejected, SampleAssembler
+from snd_monitor.core.sampling import REASONS, Rejected, SampleAssembler
 
 TEAM = ("a0", "a1", "a2")
 

@@ -1,6 +1,6 @@
 """Synthetic rosbag2 recordings of a team for the bag/analyze tests and bench/bench_analyze.py (no DDS).
 
-``write_team_bag`` writes, with snd_monitor.bag.BagWriter (rosbags), what a live team would record:
+``write_team_bag`` writes, with snd_monitor.io.bag.BagWriter (rosbags), what a live team would record:
 /<id>/observation (snd_msgs/Observation), /<id>/policy_evaluation (every policy on every agent's observation of
 the step, float32 as on the wire), optionally /snd (SystemDiversity, computed like a monitor: a DiversityWindow
 of W steps published every S steps) and /sim/disturbance (std_msgs/Float64). Policies are either closed-form
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from snd_monitor.bag import OBSERVATION, POLICY_EVALUATION, SYSTEM_DIVERSITY, BagWriter, qos_profile
+from snd_monitor.io.bag import OBSERVATION, POLICY_EVALUATION, SYSTEM_DIVERSITY, BagWriter, qos_profile
 
 STEP_NS = 50_000_000  # 20 Hz
 T0_NS = 1_700_000_000_000_000_000
@@ -75,7 +75,7 @@ def write_team_bag(path: Path, storage: str = "mcap", n_agents: int = 3, steps: 
     """Write the bag; returns {'agents', 'samples' (list of (key, step, mean, std) float64 as published),
     'snd' (list of dicts published on /snd)}. ``nan_entry`` = (policy, observed, step) gets NaN means;
     ``garbage_pe_at`` = a step at which agent_0's topic also carries an undecodable message."""
-    from snd_monitor.diversity import DiversityWindow
+    from snd_monitor.core.diversity import DiversityWindow
 
     agents = [f"agent_{i}" for i in range(n_agents)]
     policies = policies or {a: ClosedFormPolicy(i, action_dim, obs_dim) for i, a in enumerate(agents)}

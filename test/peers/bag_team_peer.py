@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     from snd_msgs.msg import Observation
     from std_msgs.msg import Float64
 
-    from snd_monitor.ros_util import float32_array, stream_qos
+    from snd_monitor.nodes.ros_util import float32_array, stream_qos
 
     rclpy.init()
     node = rclpy.create_node("bag_team_peer")

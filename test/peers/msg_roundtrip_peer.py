@@ -49,7 +49,7 @@ def main(mode: str) -> int:
     import rclpy
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-    from snd_monitor.ros_util import message_to_dict
+    from snd_monitor.nodes.ros_util import message_to_dict
 
     qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     rclpy.init()

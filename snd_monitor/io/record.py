@@ -11,7 +11,7 @@ re-creates latched topics. The subscription QoS adapts to the publishers like ``
 only if every publisher is reliable, TRANSIENT_LOCAL only if every publisher is, KEEP_LAST --depth.
 SIGINT/SIGTERM (or --duration) stops cleanly: the executor is drained of messages already delivered, the writer
 closed and metadata.yaml written. Types come from the installed interface packages (share/<pkg>/msg) or the
-Jazzy store (snd_monitor.bag); a topic whose type cannot be resolved is reported and skipped.
+Jazzy store (snd_monitor.io.bag); a topic whose type cannot be resolved is reported and skipped.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from snd_monitor.bag import STORAGE_CHOICES, BagWriter
+from snd_monitor.io.bag import STORAGE_CHOICES, BagWriter
 
 INTERNAL_TOPICS = ("/rosout", "/parameter_events")
 

@@ -24,7 +24,7 @@ from functools import partial
 
 import numpy as np
 
-from snd_monitor.ros_util import (
+from snd_monitor.nodes.ros_util import (
     REPORT_DEPTH,
     declare_typed_parameters,
     float32_array,
@@ -56,10 +56,10 @@ def _make_node_class():
     from rclpy.node import Node
     from snd_msgs.msg import Action, ActionDistribution, Observation, PolicyEvaluation
 
-    from snd_monitor.policy import bad_rows, load_policy
+    from snd_monitor.core.policy import bad_rows, load_policy
 
     class PolicyNode(Node):
-        """Thin shell around :class:`snd_monitor.policy.Policy` (see the module docstring)."""
+        """Thin shell around :class:`snd_monitor.core.policy.Policy` (see the module docstring)."""
 
         def __init__(self, **kwargs):
             super().__init__(kwargs.pop("node_name", "policy_node"), **kwargs)

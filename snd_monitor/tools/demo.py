@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from snd_monitor.ros_util import package_executable
+from snd_monitor.nodes.ros_util import package_executable
 
 SPARK = "▁▂▃▄▅▆▇█"
 
@@ -271,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
 
-    from snd_monitor import analyze
+    from snd_monitor.tools import analyze
 
     print(f"[demo] analysing {bag}", flush=True)
     code = analyze.main([str(bag), "--out", str(out / "analysis"), "--window", str(args.window),

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from snd_monitor.diversity import behavioral_distance_matrix, hse, snd
+from snd_monitor.core.diversity import behavioral_distance_matrix, hse, snd
 
 # Paper values (mean, std over seeds), copied from snd_paper.tex tables tab:invariance and tab:redundancy.
 PAPER_INVARIANCE = {

@@ -12,7 +12,7 @@ Pure Python (rosbags, mcap, numpy); never imports rclpy. Facts this follows: sha
   bag does not define falls back to the ``.msg`` files shipped in ``share/snd_msgs/msg`` (ament index, else the
   repo's ``msg_defs/msg``), other ament-indexed packages' ``share/<pkg>/msg``, then rosbags' ROS2_JAZZY store.
   Topics whose type resolves nowhere are listed in ``reader.unknown_topics`` and skipped.
-* Fast path: ``snd_monitor.cdr`` decodes snd_msgs/PolicyEvaluation CDR with ``struct``/numpy (the rosbags
+* Fast path: ``snd_monitor.io.cdr`` decodes snd_msgs/PolicyEvaluation CDR with ``struct``/numpy (the rosbags
   deserialiser is the bottleneck of an analysis). The analyser uses it only when the bag's PolicyEvaluation
   definition hashes (RIHS01) to the shipped one; test_bag checks it equals rosbags' decoding.
 * Writing: ``BagWriter`` wraps ``rosbags.rosbag2.Writer`` (metadata version 9 as Jazzy writes it, offered QoS per

@@ -1,9 +1,9 @@
 """monitor: the team's System Neural Diversity, live, from the policy nodes' evaluations.
 
 Subscribes to /<agent>/policy_evaluation (``agents`` or discovered) and joins the entries into samples with
-:class:`snd_monitor.sampling.SampleAssembler` (a sample = one observation (observed_agent_id, step) on which
+:class:`snd_monitor.core.sampling.SampleAssembler` (a sample = one observation (observed_agent_id, step) on which
 every active policy reported; exact key match, no clocks). Complete samples go into a
-:class:`snd_monitor.diversity.DiversityWindow` holding the last ``window`` observation steps; SND, HSE, the
+:class:`snd_monitor.core.diversity.DiversityWindow` holding the last ``window`` observation steps; SND, HSE, the
 distance matrix and contributions are read from it (paper Sec. "System Neural Diversity").
 
 Publishes: /snd (snd_msgs/SystemDiversity), /snd/latest (same, TRANSIENT_LOCAL depth 1), /snd/value
@@ -28,8 +28,8 @@ from functools import partial
 
 import numpy as np
 
-from snd_monitor.policy_node import AGENT_ID_RE, validate_agent_ids
-from snd_monitor.ros_util import (
+from snd_monitor.nodes.policy_node import AGENT_ID_RE, validate_agent_ids
+from snd_monitor.nodes.ros_util import (
     REPORT_DEPTH,
     declare_typed_parameters,
     latched_qos,
@@ -68,9 +68,9 @@ def _make_node_class():
     from snd_msgs.msg import PolicyEvaluation, SystemDiversity
     from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 
-    from snd_monitor import diversity
-    from snd_monitor.cdr import EvaluationLayoutCache, PolicyEvaluationBatch, decode_policy_evaluation_batch
-    from snd_monitor.sampling import Rejected, SampleAssembler
+    from snd_monitor.core import diversity
+    from snd_monitor.io.cdr import EvaluationLayoutCache, PolicyEvaluationBatch, decode_policy_evaluation_batch
+    from snd_monitor.core.sampling import Rejected, SampleAssembler
 
     class MonitorNode(Node):
         """Thin shell around SampleAssembler + DiversityWindow (see the module docstring)."""
@@ -186,7 +186,7 @@ def _make_node_class():
         def _add_agent(self, agent: str) -> None:
             from snd_msgs.msg import PolicyEvaluation
 
-            # raw=True: the callback gets the CDR bytes, decoded in one pass by snd_monitor.cdr
+            # raw=True: the callback gets the CDR bytes, decoded in one pass by snd_monitor.io.cdr
             sub = self.create_subscription(PolicyEvaluation, f"/{agent}/policy_evaluation",
                                            partial(self._on_evaluation, agent), stream_qos(), raw=True)
             self.agents[agent] = AgentState(sub, time.monotonic())
