@@ -9,7 +9,7 @@ PYTEST_ARGS ?=
 
 help:
 	@echo "make demo       live simulated team + monitor + recording + analysis (bootstraps first)"
-	@echo "make test       ruff + the whole pytest suite (bootstraps first)"
+	@echo "make test       ruff + mypy + the whole pytest suite (bootstraps first)"
 	@echo "make bench      benchmarks, printing ratios against baselines measured in the same run"
 	@echo "make reproduce  the paper's SND tables on the navigation scenario"
 
@@ -17,7 +17,7 @@ bootstrap:
 	@bash scripts/bootstrap.sh
 
 lint: bootstrap
-	@$(ENV) ruff check .
+	@$(ENV) ruff check . && mypy
 
 test: bootstrap lint
 	@$(ENV) python -m pytest -q -p no:cacheprovider $(PYTEST_ARGS)

@@ -1,5 +1,8 @@
-"""ament_python package snd_monitor: installs the Python packages snd_monitor and sim_bridge and the executables
-into lib/snd_monitor/, where `ros2 run snd_monitor <exe>` looks."""
+"""ament_python package snd_monitor.
+
+Installs the Python packages snd_monitor and sim_bridge and the executables into lib/snd_monitor/, where `ros2 run
+snd_monitor <exe>` looks.
+"""
 
 from glob import glob
 
@@ -10,12 +13,16 @@ PACKAGE = "snd_monitor"
 # executable name -> module:function. One place for the list; test/test_install.py checks each is installed.
 EXECUTABLES = {
     "policy_node": "snd_monitor.nodes.policy_node:main",
+    "policy_host": "snd_monitor.nodes.policy_host:main",
     "monitor": "snd_monitor.nodes.monitor_node:main",
     "sim_bridge": "sim_bridge.bridge_node:main",
     "analyze": "snd_monitor.tools.analyze:main",
     "record": "snd_monitor.io.record:main",
     "demo": "snd_monitor.tools.demo:main",
     "reproduce": "snd_monitor.tools.reproduce:main",
+    "train": "snd_monitor.learning.train:main",
+    "evaluate": "snd_monitor.tools.evaluate:main",
+    "import_policy": "snd_monitor.tools.import_policy:main",
 }
 
 setup(
@@ -26,7 +33,7 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
-        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/fastdds_*.xml")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,

@@ -1,6 +1,8 @@
-"""Benchmark of the offline analyser: messages/s on a generated bag of 10^5 PolicyEvaluation messages (8 agents,
-each message = one policy on all 8 observations of a step, A = 2), against a bare rosbags read + deserialise of
-the same bag in the same run (ratio; target >= 0.5).
+"""Benchmark of the offline analyser.
+
+Messages/s on a generated bag of 10^5 PolicyEvaluation messages (8 agents, each message = one policy on all 8
+observations of a step, A = 2), against a bare rosbags read + deserialise of the same bag in the same run (ratio; target
+>= 0.5).
 
 Measured, each on the same mcap bag:
   baseline   AnyReader.messages() + AnyReader.deserialize() of every message (what any rosbags tool pays)
@@ -59,9 +61,9 @@ def write_bag(path: Path) -> int:
 def main() -> int:
     from rosbags.highlevel import AnyReader
 
-    from snd_monitor.tools import analyze
     from snd_monitor.io.bag import BagReader
     from snd_monitor.io.cdr import decode_policy_evaluation
+    from snd_monitor.tools import analyze
 
     with tempfile.TemporaryDirectory(prefix="bench_analyze_") as tmp:
         bag = Path(tmp) / "bench"
@@ -87,8 +89,8 @@ def main() -> int:
         t_decode = time.perf_counter() - t0
 
         # what the analysis does on a clean bag: read, column decode, one vectorised join (add_clean)
-        from snd_monitor.io.cdr import decode_policy_evaluation_columns
         from snd_monitor.core.sampling import Rejected, SampleAssembler
+        from snd_monitor.io.cdr import decode_policy_evaluation_columns
 
         t0 = time.perf_counter()
         with BagReader(bag) as reader:

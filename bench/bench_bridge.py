@@ -1,5 +1,6 @@
-"""Lockstep ROS throughput of the sim_bridge node with 2, 4 and 8 agents, against the same scenario stepped
-headless in the same run (ratio = ROS lockstep / headless).
+"""Lockstep ROS throughput of the sim_bridge node with 2, 4 and 8 agents.
+
+The baseline is the same scenario stepped headless in the same run (ratio = ROS lockstep / headless).
 
 The team is one responder process that answers every observation at once with a zero action (so the figure is
 the bridge's lockstep round trip over DDS, not policy inference). The bridge runs uncapped (rate 0).

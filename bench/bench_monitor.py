@@ -147,26 +147,35 @@ class Bench:
             time.sleep(0.05)
         raise RuntimeError(f"subscribers did not appear within {timeout} s")
 
+    def publish_step(self, step: int) -> None:
+        """Publish the team's PolicyEvaluation messages of ``step`` (one per publisher)."""
+        for msg, pub in zip(self.msgs, self.pubs, strict=True):
+            msg.header.stamp.sec = step
+            for d in msg.distributions:
+                d.observation_step = step
+            pub.publish(msg)
+
+    def prepare_step(self, step: int) -> None:
+        """Work for ``step`` done between steps, outside the publish timing (none here)."""
+
     def run_level(self, rate: float, seconds: float) -> dict:
         """Publish steps at ``rate`` for ``seconds``; returns sent counts, achieved rate, last-publish times."""
         steps = int(rate * seconds)
         period = 1.0 / rate
         t_last = {}
-        start = time.perf_counter()
         first = self.step
+        self.prepare_step(self.step)
+        start = time.perf_counter()
         for j in range(steps):
             target = start + j * period
             now = time.perf_counter()
             if target > now:
                 time.sleep(target - now)
             s = self.step
-            for msg, pub in zip(self.msgs, self.pubs, strict=True):
-                msg.header.stamp.sec = s
-                for d in msg.distributions:
-                    d.observation_step = s
-                pub.publish(msg)
+            self.publish_step(s)
             t_last[s] = time.perf_counter()
             self.step += 1
+            self.prepare_step(self.step)
         elapsed = time.perf_counter() - start
         return {"steps": steps, "messages": steps * len(self.pubs), "achieved": steps / elapsed,
                 "t_last": t_last, "first_step": first, "last_step": self.step - 1}
@@ -212,8 +221,11 @@ def stop(proc) -> None:
 
 
 def ladder(run, log_row) -> list:
-    """Rates START_RATE, x2, ... until a level fails (or MAX_RATE passes), then BISECT geometric bisections
-    between the highest sustained and the lowest failed rate. ``run(rate)`` -> (row, ok); rows in run order."""
+    """Find the highest sustained rate: doubling, then bisection; returns the rows in run order.
+
+    Rates START_RATE, x2, ... until a level fails (or MAX_RATE passes), then BISECT geometric bisections
+    between the highest sustained and the lowest failed rate. ``run(rate)`` -> (row, ok).
+    """
     rows = []
     ok_rate, bad_rate = None, None
     rate = START_RATE
@@ -324,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
         return bare_subscriber(int(argv[1]))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     if "ROS_DOMAIN_ID" not in os.environ:
-        os.environ["ROS_DOMAIN_ID"] = str(150 + os.getpid() % 60)
+        os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 101)  # 1..101 (ephemeral ports above)
     t0 = time.monotonic()
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")),
                platform.processor())

@@ -77,7 +77,7 @@ def vmas_status() -> str | None:
     """None if VMAS is usable, else the reason it is skipped."""
     try:
         import vmas  # noqa: F401
-    except Exception as e:  # pragma: no cover - depends on the venv
+    except ImportError as e:  # pragma: no cover - depends on the venv
         return f"vmas not importable ({e}); install with `.venv/bin/pip install vmas==1.5.2` (pulls no torch)"
     return None
 

@@ -1,5 +1,8 @@
-"""`make bench`: run every bench/bench_*.py (each in its own process), stream its output, and keep a copy in
-bench_output/bench-<date>.txt. Each benchmark measures its own baseline in the same run and prints ratios."""
+"""`make bench`: run every benchmark and keep a copy of its output.
+
+Runs every bench/bench_*.py (each in its own process), stream its output, and keep a copy in
+bench_output/bench-<date>.txt. Each benchmark measures its own baseline in the same run and prints ratios.
+"""
 
 from __future__ import annotations
 
@@ -11,12 +14,13 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ORDER = ["bench_diversity", "bench_sim", "bench_bridge", "bench_monitor", "bench_analyze"]
+ORDER = ["bench_diversity", "bench_sim", "bench_bridge", "bench_monitor", "bench_analyze", "bench_train", "bench_scale"]
 
 
 def main() -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    os.environ.setdefault("ROS_DOMAIN_ID", str(150 + os.getpid() % 50))
+    # 1..101: higher ids collide with the ephemeral port range on one host
+    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 101))
     out_dir = HERE.parent / "bench_output"
     out_dir.mkdir(exist_ok=True)
     stamp = dt.datetime.now().strftime("%Y-%m-%d")

@@ -1,4 +1,6 @@
 # Parameters of the SND monitor. Use with: monitor --ros-args --params-file config/monitor.yaml
+# Ranges and meanings: snd_monitor/core/pipeline.py SETTINGS (window, metric, hse_clustering, publish_every,
+# publish_rate, max_report_rate, max_entries and agent_timeout can be changed live with `ros2 param set`).
 /**:
   ros__parameters:
     # agents: [agent_0, agent_1]   # leave unset (or empty) to discover every */policy_evaluation topic
@@ -11,6 +13,9 @@
     agent_timeout: 2.0          # s without evaluations before a policy leaves the team (WARN in /diagnostics)
     max_pending_steps: 50       # an incomplete sample expires 50 steps (1 s at 50 Hz) behind the newest step
     reset_jump: 5               # a stream stepping back by more than this many steps is a simulation reset
+    max_step_jump: 50           # an entry further ahead of the newest step is an outlier (future_step) unless a
+                                #   second policy confirms the jump
+    max_entries: 4096           # largest PolicyEvaluation (distributions) accepted; larger: too_large, not decoded
     action_dim: 0               # 0: the first evaluation fixes the team's action dimension
     discovery_period: 1.0
     diagnostics_period: 1.0

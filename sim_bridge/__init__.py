@@ -2,10 +2,13 @@
 
 Pure-Python API (no ROS): ``make_env(name, **kwargs)`` returns a PettingZoo ParallelEnv; ``SCENARIOS`` maps
 the scenario names ("navigation", "joint_passage_size", "joint_passage", "wind_flocking", "rowing") to their
-classes; ``sim_bridge.policies`` holds the hand-written reference policies (TorchScript-exportable) and
-``evaluate_success``. See docs/scenarios.md for observation/action layouts and physics choices.
+classes (a registry filled by ``register_scenario``); each scenario's hand-written reference policies
+(TorchScript-exportable) sit in its own module behind ``Scenario.reference_policies``, and
+``sim_bridge.policies`` re-exports them with ``export_reference_policies`` and ``evaluate_success``.
+See docs/scenarios.md for observation/action layouts and physics choices.
 """
 
-from .env import SCENARIOS, SimParallelEnv, make_env
+from .core import Scenario, register_scenario
+from .env import SCENARIOS, SimParallelEnv, build_scenario, make_env
 
-__all__ = ["SCENARIOS", "SimParallelEnv", "make_env"]
+__all__ = ["SCENARIOS", "Scenario", "SimParallelEnv", "build_scenario", "make_env", "register_scenario"]

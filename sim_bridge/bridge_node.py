@@ -20,6 +20,10 @@ actions arrived (zero-order hold). The step counter is monotonic across episodes
 
 A bad action (wrong length, NaN/Inf, wrong agent id) is rejected, counted and replaced by the last valid one; the
 sim never dies on a message.
+
+Parameters (``PARAMETERS``): ``rate``, ``action_timeout``, ``obs_noise``, ``max_total_steps``, ``frame_id``,
+``wind`` and ``goal_spread`` change at runtime (``ros2 param set``); the others are read-only and a set is refused
+with the reason.
 """
 
 from __future__ import annotations
@@ -28,13 +32,23 @@ import math
 import time
 import zlib
 from collections import Counter
+from functools import partial
 from typing import Any
 
 import numpy as np
 import yaml
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+from rosgraph_msgs.msg import Clock
+from snd_msgs.msg import Action, Observation
+from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, String, UInt32
+from visualization_msgs.msg import Marker, MarkerArray
 
-from sim_bridge import SCENARIOS
-from snd_monitor.nodes.ros_util import declare_typed_parameters, latched_qos, publish_diagnostics, stream_qos
+from sim_bridge import SCENARIOS, build_scenario
+from snd_monitor.nodes.parameters import ParamSpec, declare_parameters
+from snd_monitor.nodes.ros_util import ThrottledLog, latched_qos, publish_diagnostics, run_node, stream_qos
 
 # Disturbance key -> scenario setter; the scenario attribute of the same name holds the current value.
 DISTURBANCES = {"wind": "set_wind", "goal_spread": "set_goal_spread"}
@@ -65,29 +79,32 @@ def parse_schedule(text: str) -> list[tuple[int, str, float]]:
     return sorted(events)
 
 
-def make_scenario(name: str, args_text: str, seed: int, obs_noise: float):
-    """Build the scenario from the node parameters (``scenario_args`` is a YAML/JSON mapping of kwargs)."""
-    if name not in SCENARIOS:
-        raise ValueError(f"scenario {name!r} unknown; choose one of {sorted(SCENARIOS)}")
+def parse_scenario_args(text: str) -> dict[str, Any]:
+    """``scenario_args`` (a YAML/JSON mapping such as ``"{n_agents: 4}"``) as a dict; ValueError otherwise."""
     try:
-        kwargs = yaml.safe_load(args_text) if args_text.strip() else {}
+        kwargs = yaml.safe_load(text) if text.strip() else {}
     except yaml.YAMLError as err:
         raise ValueError(f"scenario_args is not a YAML mapping: {err}") from None
     if not isinstance(kwargs, dict):
-        raise ValueError(f"scenario_args must be a mapping such as '{{n_agents: 4}}', got {args_text!r}")
-    try:
-        scenario = SCENARIOS[name](seed=seed, obs_noise=obs_noise, **kwargs)
-    except TypeError as err:
-        raise ValueError(f"scenario_args for {name}: {err}") from None
+        raise ValueError(f"scenario_args must be a mapping such as '{{n_agents: 4}}', got {text!r}")
+    return kwargs
+
+
+def make_scenario(name: str, args_text: str, seed: int, obs_noise: float):
+    """Build and reset the scenario from the node parameters; kwargs are checked by name and type."""
+    if name not in SCENARIOS:
+        raise ValueError(f"scenario {name!r} unknown; choose one of {sorted(SCENARIOS)}")
+    kwargs = parse_scenario_args(args_text)
+    for fixed in ("seed", "obs_noise"):
+        if fixed in kwargs:
+            raise ValueError(f"scenario_args must not set {fixed!r}; use the {fixed} parameter")
+    scenario = build_scenario(name, seed=seed, obs_noise=obs_noise, **kwargs)
     scenario.reset(seed=seed)
     return scenario
 
 
 def marker_array(primitives: list[tuple], frame_id: str, stamp: Any):
     """visualization_msgs/MarkerArray from the scenario's render primitives (circles, lines, arrows, polygons)."""
-    from geometry_msgs.msg import Point
-    from visualization_msgs.msg import Marker, MarkerArray
-
     out = MarkerArray()
     for idx, prim in enumerate(primitives):
         kind = prim[0]
@@ -133,58 +150,59 @@ def _colour(prim: tuple) -> tuple[float, float, float]:
     )
 
 
-class SimBridgeNode:
-    """rclpy shell around a ``sim_bridge`` scenario (see the module docstring for topics and modes)."""
+PARAMETERS = (
+    ParamSpec("scenario", "wind_flocking", "string", "scenario name", choices=tuple(SCENARIOS)),
+    ParamSpec("scenario_args", "", "string", "YAML mapping of scenario kwargs, e.g. '{n_agents: 4}'"),
+    ParamSpec("seed", 0, "int", "seed of the scenario RNG", range=(0, 2**62)),
+    ParamSpec("mode", "lockstep", "string", "lockstep (wait for every action) or realtime (fixed rate)",
+              choices=("lockstep", "realtime")),
+    ParamSpec("rate", 20.0, "double", "Hz; step-rate cap in lockstep (0 = none), the step rate in realtime",
+              range=(0.0, 10_000.0), runtime=True),
+    ParamSpec("action_timeout", 0.5, "double", "s; lockstep wait for the actions of a step",
+              range=(1e-3, 3600.0), runtime=True),
+    ParamSpec("obs_noise", 0.0, "double", "half-width of the uniform noise on every observation element",
+              range=(0.0, 1e6), runtime=True),
+    ParamSpec("disturbance_schedule", "", "string", "STEP:KEY=VALUE; ... (keys wind, goal_spread)"),
+    ParamSpec("max_total_steps", 0, "int", "stop stepping after this many steps (0 = never)",
+              range=(0, 2**62), runtime=True),
+    ParamSpec("frame_id", "world", "string", "frame of the markers", runtime=True),
+    ParamSpec("min_observation_subscribers", 1, "int",
+              "lockstep: matched subscribers each observation topic needs before step 0", range=(0, 1000)),
+    ParamSpec("wind", -1.0, "double", "m/s^2 wind strength (wind_flocking); -1 = the scenario's",
+              range=(-1.0, 1e4), runtime=True),
+    ParamSpec("goal_spread", -1.0, "double", "navigation goal spread (1 = as spawned, 0 = merged); -1 = 1",
+              range=(-1.0, 1e4), runtime=True),
+)
 
-    def __init__(self):
-        from diagnostic_msgs.msg import DiagnosticArray
-        from rcl_interfaces.msg import SetParametersResult
-        from rclpy.node import Node
-        from rclpy.qos import QoSProfile
-        from rosgraph_msgs.msg import Clock
-        from snd_msgs.msg import Action, Observation
-        from std_msgs.msg import Float64, Float64MultiArray, String, UInt32
-        from visualization_msgs.msg import MarkerArray
 
-        self._SetParametersResult = SetParametersResult
-        self.node = node = Node("sim_bridge")
-        prm = declare_typed_parameters(node, [
-            ("scenario", "wind_flocking", "string", "scenario name"),
-            ("scenario_args", "", "string", "YAML mapping of scenario kwargs"),
-            ("seed", 0, "int", "seed of the scenario RNG"),
-            ("mode", "lockstep", "string", "lockstep | realtime"),
-            ("rate", 20.0, "double", "step rate cap (lockstep) or rate (realtime), Hz"),
-            ("action_timeout", 0.5, "double", "lockstep wait for actions, s"),
-            ("obs_noise", 0.0, "double", "uniform observation noise half-width"),
-            ("disturbance_schedule", "", "string", "STEP:KEY=VALUE; ... (keys wind, goal_spread)"),
-            ("max_total_steps", 0, "int", "stop stepping after this many steps (0 = never)"),
-            ("frame_id", "world", "string", "frame of the markers"),
-            ("min_observation_subscribers", 1, "int",
-             "lockstep: matched subscribers each observation topic needs before step 0"),
-            ("wind", -1.0, "double", "wind strength m/s^2 (wind_flocking); settable live; -1 = scenario default"),
-        ])
+class SimBridgeNode(Node):
+    """rclpy shell around a ``sim_bridge`` scenario (see the module docstring for topics and modes).
+
+    Keyword arguments go to ``rclpy.node.Node`` (``parameter_overrides``, ``context``, ...). Raises ValueError
+    for a bad parameter.
+    """
+
+    def __init__(self, node_name: str = "sim_bridge", **kwargs: Any):
+        super().__init__(node_name, **kwargs)
+        prm = declare_parameters(self, PARAMETERS, on_change=self._on_parameters)
         self.scenario_name, self.seed, self.mode = prm["scenario"], prm["seed"], prm["mode"]
         self.rate, self.action_timeout = prm["rate"], prm["action_timeout"]
         self.max_total_steps, self.frame_id = prm["max_total_steps"], prm["frame_id"]
         self.min_observers = prm["min_observation_subscribers"]
-        scenario_args, obs_noise, schedule_text, wind0 = (
-            prm["scenario_args"], prm["obs_noise"], prm["disturbance_schedule"], prm["wind"])
-
-        if self.mode not in ("lockstep", "realtime"):
-            raise ValueError(f"mode must be 'lockstep' or 'realtime', got {self.mode!r}")
-        if not (self.rate >= 0 and math.isfinite(self.rate)) or (self.mode == "realtime" and self.rate <= 0):
-            raise ValueError(f"rate must be >= 0 (and > 0 in realtime mode), got {self.rate}")
-        if not self.action_timeout > 0:
-            raise ValueError(f"action_timeout must be > 0 s, got {self.action_timeout}")
-        self.schedule = parse_schedule(schedule_text)
-        self.scenario = make_scenario(self.scenario_name, scenario_args, self.seed, obs_noise)
-        if wind0 >= 0 and not hasattr(self.scenario, "set_wind"):
-            raise ValueError(f"scenario {self.scenario_name} has no wind; drop the wind parameter")
+        if self.mode == "realtime" and self.rate <= 0:
+            raise ValueError(f"rate must be > 0 in realtime mode, got {self.rate}")
+        self.schedule = parse_schedule(prm["disturbance_schedule"])
+        self.scenario = make_scenario(self.scenario_name, prm["scenario_args"], self.seed, prm["obs_noise"])
         for _, key, _ in self.schedule:
             if not hasattr(self.scenario, DISTURBANCES[key]):
                 raise ValueError(f"scenario {self.scenario_name} has no {key}; fix disturbance_schedule")
-        if wind0 >= 0:
-            self.scenario.set_wind(float(wind0))
+        self._disturbance_default = {key: getattr(self.scenario, key) for key in DISTURBANCES
+                                     if hasattr(self.scenario, DISTURBANCES[key])}
+        for key in DISTURBANCES:
+            if prm[key] >= 0:
+                if key not in self._disturbance_default:
+                    raise ValueError(f"scenario {self.scenario_name} has no {key}; drop the {key} parameter")
+                getattr(self.scenario, DISTURBANCES[key])(float(prm[key]))
 
         n, self.act_dim = self.scenario.n_agents, self.scenario.act_dim
         self.agent_ids = [f"agent_{i}" for i in range(n)]
@@ -197,46 +215,72 @@ class SimBridgeNode:
         self.counts: Counter[str] = Counter()
         self._status_t0, self._status_steps = time.monotonic(), 0
         self._last_markers = 0.0
+        self.log = ThrottledLog(self.get_logger())
 
         reliable, latched = stream_qos(), latched_qos()
-        self._Observation, self._Float64, self._String = Observation, Float64, String
-        self._Float64MultiArray, self._UInt32, self._Clock = Float64MultiArray, UInt32, Clock
-        self.obs_pubs = {
-            a: node.create_publisher(Observation, f"/{a}/observation", reliable) for a in self.agent_ids
-        }
-        self.action_subs = [
-            node.create_subscription(Action, f"/{a}/action", lambda msg, i=i: self._on_action(i, msg), reliable)
-            for i, a in enumerate(self.agent_ids)
-        ]
-        self.reward_pub = node.create_publisher(Float64MultiArray, "/sim/reward", reliable)
-        self.episode_pub = node.create_publisher(UInt32, "/sim/episode", latched)
-        self.disturbance_pub = node.create_publisher(Float64, "/sim/disturbance", latched)
-        self.events_pub = node.create_publisher(String, "/sim/events", QoSProfile(depth=50))
-        self.marker_pub = node.create_publisher(MarkerArray, "/sim/markers", QoSProfile(depth=2))
-        self.clock_pub = (
-            node.create_publisher(Clock, "/clock", QoSProfile(depth=10)) if self.mode == "lockstep" else None
-        )
-        self.diag_pub = node.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(depth=10))
-        node.add_on_set_parameters_callback(self._on_parameters)
+        self.obs_pubs = {a: self.create_publisher(Observation, f"/{a}/observation", reliable) for a in self.agent_ids}
+        self.action_subs = [self.create_subscription(Action, f"/{a}/action", partial(self._on_action, i), reliable)
+                            for i, a in enumerate(self.agent_ids)]
+        self.reward_pub = self.create_publisher(Float64MultiArray, "/sim/reward", reliable)
+        self.episode_pub = self.create_publisher(UInt32, "/sim/episode", latched)
+        self.disturbance_pub = self.create_publisher(Float64, "/sim/disturbance", latched)
+        self.events_pub = self.create_publisher(String, "/sim/events", QoSProfile(depth=50))
+        self.marker_pub = self.create_publisher(MarkerArray, "/sim/markers", QoSProfile(depth=2))
+        self.clock_pub = (self.create_publisher(Clock, "/clock", QoSProfile(depth=10))
+                          if self.mode == "lockstep" else None)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(depth=10))
 
         self.episode_pub.publish(UInt32(data=0))
         self._apply_schedule(0)
         self._publish_disturbance()
-        period = 1.0 / self.rate if self.mode == "realtime" else 0.002
-        node.create_timer(period, self._on_timer)
-        node.create_timer(STATUS_PERIOD_S, self._publish_status)
-        node.get_logger().info(
+        self.step_timer = self.create_timer(self._timer_period(), self._on_timer)
+        self.create_timer(STATUS_PERIOD_S, self._publish_status)
+        self.get_logger().info(
             f"{self.scenario_name}: {n} agents, obs_dim {self.scenario.obs_dim}, act_dim {self.act_dim}, "
-            f"mode {self.mode}, rate {self.rate} Hz"
-        )
+            f"mode {self.mode}, rate {self.rate} Hz")
         # Lockstep waits until every robot is on the graph (a subscriber on its observation topic and a publisher
         # on its action topic) before publishing step 0, so no step is lost to discovery. Realtime starts at once.
         self.started = self.mode == "realtime"
         if self.started:
             self._publish_observations()
 
+    def _timer_period(self) -> float:
+        """S between step-timer ticks: 1/rate in realtime; in lockstep a 2 ms poll for timeouts and the cap."""
+        return 1.0 / self.rate if self.mode == "realtime" else 0.002
+
+    # ------------------------------------------------------------------------------------------ parameters
+    def _on_parameters(self, changes: dict[str, Any]) -> str | None:
+        """Apply runtime parameters (type, range and choices already checked) or return why not (none applied)."""
+        if "rate" in changes and self.mode == "realtime" and changes["rate"] <= 0:
+            return "rate must be > 0 in realtime mode"
+        for key in DISTURBANCES:
+            if key in changes and key not in self._disturbance_default:
+                return f"scenario {self.scenario_name} has no {key}"
+        for key in DISTURBANCES:
+            if key in changes:
+                value = changes[key] if changes[key] >= 0 else self._disturbance_default[key]
+                try:
+                    getattr(self.scenario, DISTURBANCES[key])(float(value))
+                except ValueError as err:
+                    return str(err)
+                self._event(f"step={self.step} {key}={float(value)} (parameter)")
+                self._publish_disturbance()
+        if "rate" in changes:
+            self.rate = float(changes["rate"])
+            if self.mode == "realtime":
+                self.step_timer.timer_period_ns = int(1e9 / self.rate)
+        if "action_timeout" in changes:
+            self.action_timeout = float(changes["action_timeout"])
+        if "obs_noise" in changes:
+            self.scenario.obs_noise = float(changes["obs_noise"])
+        if "max_total_steps" in changes:
+            self.max_total_steps = int(changes["max_total_steps"])
+        if "frame_id" in changes:
+            self.frame_id = changes["frame_id"]
+        return None
+
     # ------------------------------------------------------------------------------------------ callbacks
-    def _on_action(self, index: int, msg) -> None:
+    def _on_action(self, index: int, msg: Action) -> None:
         agent = self.agent_ids[index]
         data = np.frombuffer(msg.data, dtype=np.float32) if len(msg.data) else np.zeros(0, np.float32)
         reason = None
@@ -248,10 +292,7 @@ class SimBridgeNode:
             reason = "non_finite"
         if reason is not None:
             self.counts[f"rejected_action_{reason}"] += 1
-            self.node.get_logger().warn(
-                f"rejected action from {agent} ({reason}); holding the last valid one",
-                throttle_duration_sec=2.0,
-            )
+            self.log("warning", reason, f"rejected action from {agent} ({reason}); holding the last valid one")
             if self.mode == "lockstep" and msg.step == self.step:
                 self.pending.discard(agent)  # answered, badly: hold its last action for this step
             return
@@ -264,8 +305,11 @@ class SimBridgeNode:
             self._on_timer()  # the last action of step t is in: step now rather than at the next timer tick
 
     def _team_present(self) -> bool:
-        """Every observation publisher has >= min_observation_subscribers matched readers and every action
-        subscription a matched writer (matched endpoints, not just graph entries: no message lost to discovery)."""
+        """Whether the team is connected, so that no message is lost to discovery.
+
+        Every observation publisher has >= min_observation_subscribers matched readers and every action
+        subscription a matched writer (matched endpoints, not just graph entries).
+        """
         return all(self.obs_pubs[a].get_subscription_count() >= self.min_observers for a in self.agent_ids) and all(
             sub.get_publisher_count() > 0 for sub in self.action_subs)
 
@@ -275,8 +319,8 @@ class SimBridgeNode:
         now = time.monotonic()
         if not self.started:
             if not self._team_present():
-                self.node.get_logger().info("lockstep: waiting for every agent's observation subscriber and action "
-                                            "publisher", throttle_duration_sec=5.0)
+                self.log("info", "waiting", "lockstep: waiting for every agent's observation subscriber and action "
+                                            "publisher")
                 return
             self.started = True
             self._publish_observations()
@@ -288,30 +332,12 @@ class SimBridgeNode:
             if now - self.waiting_since < self.action_timeout:
                 return
             self.counts["action_timeouts"] += len(self.pending)
-            self.node.get_logger().warn(
-                f"step {self.step}: no action from {sorted(self.pending)} within "
-                f"{self.action_timeout} s; holding their last actions",
-                throttle_duration_sec=2.0,
-            )
+            self.log("warning", "timeout", f"step {self.step}: no action from {sorted(self.pending)} within "
+                                           f"{self.action_timeout} s; holding their last actions")
+            self.pending = set()
         if self.rate > 0 and now - self.last_step_time < 1.0 / self.rate:
             return
         self._advance()
-
-    def _on_parameters(self, params):
-        for prm in params:
-            if prm.name == "wind":
-                if not hasattr(self.scenario, "set_wind"):
-                    return self._SetParametersResult(successful=False, reason="this scenario has no wind")
-                try:
-                    if prm.value >= 0:
-                        self.scenario.set_wind(float(prm.value))
-                except (TypeError, ValueError) as err:
-                    return self._SetParametersResult(successful=False, reason=str(err))
-                self._event(f"step={self.step} wind={float(prm.value)} (parameter)")
-                self._publish_disturbance()
-            elif prm.name in ("scenario", "scenario_args", "mode", "seed"):
-                return self._SetParametersResult(successful=False, reason=f"{prm.name} is fixed at startup")
-        return self._SetParametersResult(successful=True)
 
     # ------------------------------------------------------------------------------------------- stepping
     def _advance(self) -> None:
@@ -320,14 +346,13 @@ class SimBridgeNode:
         self.step += 1
         self._status_steps += 1
         self.last_step_time = time.monotonic()
-        reward_msg = self._Float64MultiArray(data=[float(r) for r in rewards])
-        reward_msg.layout.dim = [_dim("agent", len(rewards), 1)]
-        reward_msg.layout.dim[0].label = ",".join(self.agent_ids)
+        reward_msg = Float64MultiArray(data=[float(r) for r in rewards])
+        reward_msg.layout.dim = [MultiArrayDimension(label=",".join(self.agent_ids), size=len(rewards), stride=1)]
         self.reward_pub.publish(reward_msg)
         if terminated or truncated:
             self.episode += 1
             self.scenario.reset()
-            self.episode_pub.publish(self._UInt32(data=self.episode))
+            self.episode_pub.publish(UInt32(data=self.episode))
             self._event(f"step={self.step} reset episode={self.episode} success={info.get('success')}")
         if self._apply_schedule(self.step):
             self._publish_disturbance()
@@ -343,16 +368,16 @@ class SimBridgeNode:
         return changed
 
     def _publish_observations(self) -> None:
-        now = self.node.get_clock().now()
+        now = self.get_clock().now()
         if self.clock_pub is not None:
             sim_ns = int(round(self.step * self.scenario.dt * 1e9))
-            clock = self._Clock()
+            clock = Clock()
             clock.clock.sec, clock.clock.nanosec = divmod(sim_ns, 1_000_000_000)
             self.clock_pub.publish(clock)
         stamp = now.to_msg()
         obs = self.scenario.observations()
         for i, agent in enumerate(self.agent_ids):
-            msg = self._Observation(agent_id=agent, step=self.step)
+            msg = Observation(agent_id=agent, step=self.step)
             msg.header.stamp, msg.header.frame_id = stamp, self.frame_id
             msg.data = obs[i].astype(np.float32).tolist()
             self.obs_pubs[agent].publish(msg)
@@ -367,47 +392,31 @@ class SimBridgeNode:
         for key in DISTURBANCES:
             value = getattr(self.scenario, key, None)
             if value is not None:
-                self.disturbance_pub.publish(self._Float64(data=float(value)))
+                self.disturbance_pub.publish(Float64(data=float(value)))
 
     def _event(self, text: str) -> None:
-        self.events_pub.publish(self._String(data=text))
-        self.node.get_logger().info(text)
+        self.events_pub.publish(String(data=text))
+        self.get_logger().info(text)
 
     def _publish_status(self) -> None:
-        from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
-
         now = time.monotonic()
         rate = self._status_steps / max(now - self._status_t0, 1e-9)
         self._status_t0, self._status_steps = now, 0
         status = DiagnosticStatus(name="sim_bridge", hardware_id=self.scenario_name)
-        problems = sum(
-            v for k, v in self.counts.items() if k.startswith("rejected") or k == "action_timeouts"
-        )
+        problems = sum(v for k, v in self.counts.items() if k.startswith("rejected") or k == "action_timeouts")
         status.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
-        status.message = f"step {self.step}, {rate:.1f} steps/s" + (
-            f", {problems} action problems" if problems else ""
-        )
-        values = {"step": self.step, "episode": self.episode, "steps_per_s": f"{rate:.2f}", **self.counts}
+        status.message = f"step {self.step}, {rate:.1f} steps/s" + (f", {problems} action problems" if problems else "")
+        if not self.started:
+            status.message += "; waiting for the team"
+        values = {"step": self.step, "episode": self.episode, "steps_per_s": f"{rate:.2f}", "rate": self.rate,
+                  "started": self.started, **self.counts}
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
-        publish_diagnostics(self.node, self.diag_pub, [status])
-
-
-def _dim(label: str, size: int, stride: int):
-    from std_msgs.msg import MultiArrayDimension
-
-    return MultiArrayDimension(label=label, size=size, stride=stride)
+        publish_diagnostics(self, self.diag_pub, [status])
 
 
 def main(argv: list[str] | None = None) -> int:
-    from snd_monitor.nodes.ros_util import run_node
-
-    holder: dict[str, SimBridgeNode] = {}
-
-    def make():
-        holder["bridge"] = SimBridgeNode()
-        return holder["bridge"].node
-
-    return run_node(make, argv)
+    """Entry point of the ``sim_bridge`` executable; returns the exit code."""
+    return run_node(SimBridgeNode, argv)
 
 
 if __name__ == "__main__":

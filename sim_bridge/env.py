@@ -21,23 +21,25 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from . import navigation, passage, rowing, wind_flocking  # noqa: F401 - importing registers the scenarios
 from . import render as _render
-from .core import Scenario
-from .navigation import Navigation
-from .passage import JointPassage, JointPassageSize
-from .rowing import Rowing
-from .wind_flocking import WindFlocking
+from .core import SCENARIOS, Scenario
 
-SCENARIOS: dict[str, type[Scenario]] = {
-    "navigation": Navigation,
-    "joint_passage_size": JointPassageSize,
-    "joint_passage": JointPassage,
-    "wind_flocking": WindFlocking,
-    "rowing": Rowing,
-}
+
+def build_scenario(name: str, **kwargs: Any) -> Scenario:
+    """The registered scenario ``name`` built with ``kwargs``, checked by name and type first.
+
+    Raises:
+        ValueError: unknown scenario, a kwarg it does not have (a misspelling), a wrong type or a bad value.
+    """
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; choose one of {sorted(SCENARIOS)}")
+    cls = SCENARIOS[name]
+    return cls(**cls.checked_kwargs(kwargs))
 
 
 class SimParallelEnv(ParallelEnv):
+    """PettingZoo ParallelEnv over one sim_bridge Scenario: dict observations/actions keyed by agent name."""
     metadata = {"render_modes": ["rgb_array"], "name": "sim_bridge", "is_parallelizable": True}
 
     def __init__(self, scenario: Scenario, render_mode: str | None = None, render_size: int = 400):
@@ -63,14 +65,17 @@ class SimParallelEnv(ParallelEnv):
 
     @functools.cache  # noqa: B019 - the cache lives as long as the env, by design
     def observation_space(self, agent: str) -> spaces.Box:
+        """Box of ``agent``'s observation [obs_dim] (float32, unbounded)."""
         return self._obs_spaces[agent]
 
     @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Box:
+        """Box of ``agent``'s action [act_dim] within the scenario's action bounds."""
         return self._act_spaces[agent]
 
     @property
     def obs_layout(self) -> list[tuple[str, int, int]]:
+        """The scenario's observation layout: (name, start, stop) column ranges."""
         return self.scenario.obs_layout
 
     def _obs_dict(self) -> dict[str, np.ndarray]:
@@ -78,15 +83,17 @@ class SimParallelEnv(ParallelEnv):
         return {a: obs[i] for i, a in enumerate(self.possible_agents)}
 
     def reset(self, seed: int | None = None, options: dict | None = None):
+        """Start an episode (seeded when ``seed`` is given); returns (observations, infos) keyed by agent."""
         if seed is not None:
             for i, a in enumerate(self.possible_agents):
                 self._act_spaces[a].seed(seed + i)
         self.scenario.reset(seed=seed)
         self.agents = list(self.possible_agents)
-        infos = {a: {} for a in self.agents}
+        infos: dict[str, dict[str, Any]] = {a: {} for a in self.agents}
         return self._obs_dict(), infos
 
     def step(self, actions: dict[str, np.ndarray]):
+        """Apply ``actions`` (missing agents act 0); returns (observations, rewards, terminated, truncated, infos)."""
         if not self.agents:
             raise RuntimeError("episode is over: call reset()")
         arr = np.zeros((self.scenario.n_agents, self.scenario.act_dim))
@@ -106,6 +113,7 @@ class SimParallelEnv(ParallelEnv):
         return obs, rewards, terms, truncs, infos
 
     def render(self) -> np.ndarray | None:
+        """The current frame as an RGB array [H, W, 3] (uint8), or None when render_mode is None."""
         if self.render_mode is None:
             return None
         if self.scenario.space is None:
@@ -114,18 +122,14 @@ class SimParallelEnv(ParallelEnv):
         return _render.draw(bounds, prims, size=self.render_size)
 
     def state_dict(self) -> dict[str, Any]:
+        """The scenario's state (positions, velocities, goals, task state)."""
         return self.scenario.state()
 
     def close(self) -> None:
+        """Nothing to release (the pymunk world lives in the scenario)."""
         pass
 
 
 def make_env(name: str, render_mode: str | None = None, render_size: int = 400, **kwargs) -> SimParallelEnv:
-    """Build scenario ``name`` (a key of SCENARIOS) with its kwargs, wrapped as a PettingZoo ParallelEnv."""
-    if name not in SCENARIOS:
-        raise ValueError(f"unknown scenario {name!r}; choose one of {sorted(SCENARIOS)}")
-    try:
-        scenario = SCENARIOS[name](**kwargs)
-    except TypeError as e:
-        raise ValueError(f"bad kwargs for scenario {name!r}: {e}") from e
-    return SimParallelEnv(scenario, render_mode=render_mode, render_size=render_size)
+    """Scenario ``name`` (a key of SCENARIOS) built with ``kwargs`` (:func:`build_scenario`) as a ParallelEnv."""
+    return SimParallelEnv(build_scenario(name, **kwargs), render_mode=render_mode, render_size=render_size)

@@ -39,11 +39,20 @@ from typing import Any
 
 import numpy as np
 import pymunk
+import torch
+from torch import Tensor, nn
 
-from .core import ALL_CATS, CAT_AGENT, Scenario
+from .core import ALL_CATS, CAT_AGENT, Scenario, layout_slices, register_scenario
 
 
+def navigation_layout(n_goals: int) -> list[tuple[str, int, int]]:
+    """Observation layout of an agent with ``n_goals`` goals: pos, vel, pos_minus_goal_<k> (2 each)."""
+    return [("pos", 0, 2), ("vel", 2, 4)] + [(f"pos_minus_goal_{j}", 4 + 2 * j, 6 + 2 * j) for j in range(n_goals)]
+
+
+@register_scenario
 class Navigation(Scenario):
+    """Multi-goal navigation (paper sec:navigation; scenarios.md §2): each agent steers to its assigned goal."""
     name = "navigation"
     act_dim = 2
     dt = 0.1
@@ -86,9 +95,7 @@ class Navigation(Scenario):
         self.collisions = bool(collisions)
         self.goal_clearance = float(goal_clearance)
         self.obs_dim = 4 + 2 * self.n_goals
-        self.obs_layout = [("pos", 0, 2), ("vel", 2, 4)] + [
-            (f"pos_minus_goal_{j}", 4 + 2 * j, 6 + 2 * j) for j in range(self.n_goals)
-        ]
+        self.obs_layout = navigation_layout(self.n_goals)
         self._layout_check(self.obs_layout, self.obs_dim)
         self.goals = np.zeros((self.n_goals, 2))
         self._spawn_goals = self.goals.copy()
@@ -141,7 +148,7 @@ class Navigation(Scenario):
             s = pymunk.Circle(b, r)
             s.elasticity, s.friction = 0.0, 0.0
             s.filter = pymunk.ShapeFilter(categories=CAT_AGENT, mask=mask & ALL_CATS)
-            self.space.add(b, s)
+            self.world.add(b, s)
             self.bodies.append(b)
         self._prev_dist = self._goal_dists()
 
@@ -151,9 +158,11 @@ class Navigation(Scenario):
 
     # ----------------------------------------------------------------------------------------- task terms
     def positions(self) -> np.ndarray:
+        """Agent positions [n, 2] (m)."""
         return np.array([tuple(b.position) for b in self.bodies])
 
     def velocities(self) -> np.ndarray:
+        """Agent velocities [n, 2] (m/s)."""
         return np.array([tuple(b.velocity) for b in self.bodies])
 
     def _goal_dists(self) -> np.ndarray:
@@ -185,9 +194,11 @@ class Navigation(Scenario):
 
     @property
     def success(self) -> bool:
+        """Whether every agent reached its goal this episode."""
         return bool(getattr(self, "_success", False))
 
     def state(self) -> dict[str, Any]:
+        """Agent bodies, goals [n_goals, 2], goal index per agent, step count and done flag."""
         return {
             "agents": [self._body_state(b) for b in self.bodies],
             "goals": self.goals.copy(),
@@ -196,7 +207,20 @@ class Navigation(Scenario):
             "done": self.done,
         }
 
-    def render_primitives(self):
+    def reference_policies(self, variant: str, std: float | None = None) -> list[nn.Module]:
+        """Heterogeneous: agent i steers to its own goal index (agents sharing a goal get identical modules).
+
+        Homogeneous: one module heading to goal 0 (it cannot observe its goal; solves the task only when every
+        agent's goal is goal 0).
+        """
+        kw: dict[str, Any] = {} if std is None else {"std": float(std)}
+        if self._check_variant(variant):
+            return [NavigationPolicy(self.n_goals, int(self.goal_of_agent[i]), layout=self.obs_layout, **kw)
+                    for i in range(self.n_agents)]
+        return [NavigationPolicy(self.n_goals, 0, layout=self.obs_layout, **kw)] * self.n_agents
+
+    def render_primitives(self) -> tuple[tuple[float, float, float, float], list[tuple]]:
+        """World bounds and drawing primitives (goals, agents) for sim_bridge.render."""
         prims: list[tuple] = []
         for j, g in enumerate(self.goals):
             prims.append(("circle", g[0], g[1], self.goal_radius, ("goal", j), False))
@@ -219,3 +243,41 @@ class Navigation(Scenario):
 
 
 Navigation.__doc__ = __doc__
+
+
+class NavigationPolicy(nn.Module):
+    """PD force towards goal ``goal_index`` (or the nearest goal if ``nearest``): u = clamp(-kp (p - g) - kd v).
+
+    Reads ``vel`` and ``pos_minus_goal_<k>`` of the observation layout (default: ``navigation_layout``);
+    action: force (N) in [-1, 1]^2. Policy contract: forward(obs [B, obs_dim]) -> (mean, std) [B, 2].
+    """
+
+    def __init__(self, n_goals: int, goal_index: int = 0, nearest: bool = False, kp: float = 6.0,
+                 kd: float = 1.5, std: float = 0.05, layout: list[tuple[str, int, int]] | None = None):
+        super().__init__()
+        if not 0 <= goal_index < n_goals:
+            raise ValueError(f"goal_index {goal_index} not in [0, {n_goals})")
+        layout = navigation_layout(n_goals) if layout is None else layout
+        (self.v0, self.v1), *goals = layout_slices(layout, "vel", *(f"pos_minus_goal_{j}" for j in range(n_goals)))
+        if any(b - a != 2 for a, b in goals):
+            raise ValueError("pos_minus_goal_<k> entries must be 2-vectors")
+        # goal k's columns; read as one slice when the entries follow each other in goal order
+        self.goal_cols: Tensor
+        self.register_buffer("goal_cols", torch.tensor([c for a, b in goals for c in range(a, b)]))
+        self.contiguous = all(g[0] == f[1] for f, g in zip(goals, goals[1:], strict=False))
+        self.g0, self.g1 = goals[0][0], goals[-1][1]
+        self.n_goals, self.goal_index, self.nearest = int(n_goals), int(goal_index), bool(nearest)
+        self.kp, self.kd, self.std = float(kp), float(kd), float(std)
+
+    def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """Observations [B, obs_dim] -> (mean, std), each [B, 2]: velocity towards the goal (nearest or assigned)."""
+        v = obs[:, self.v0 : self.v1]
+        cols = obs[:, self.g0 : self.g1] if self.contiguous else obs.index_select(1, self.goal_cols)
+        rel = cols.reshape(obs.shape[0], self.n_goals, 2)
+        if self.nearest:
+            idx = torch.argmin(torch.linalg.vector_norm(rel, dim=2), dim=1)
+            sel = rel[torch.arange(obs.shape[0]), idx]
+        else:
+            sel = rel[:, self.goal_index]
+        mean = torch.clamp(-self.kp * sel - self.kd * v, -1.0, 1.0)
+        return mean, torch.full_like(mean, self.std)

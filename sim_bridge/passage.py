@@ -1,5 +1,7 @@
-"""Joint passage tasks: two robots on a linkage cross a wall (paper subsec:different_size_passage and
-subsec:asymm_payload_passage; scenarios.md §3, §4).
+"""Joint passage tasks.
+
+Two robots on a linkage cross a wall (paper subsec:different_size_passage and subsec:asymm_payload_passage; scenarios.md
+§3, §4).
 
 Common physics choices (and the gap to VMAS):
   * Linkage: a separate dynamic rod body (mass 1 kg, I = L^2/12) joined to the two agents' centres by two
@@ -23,8 +25,20 @@ from typing import Any
 
 import numpy as np
 import pymunk
+import torch
+from torch import Tensor, nn
 
-from .core import CAT_AGENT, CAT_PAYLOAD, CAT_ROD, CAT_WALL, Scenario, line_angle_dist
+from .core import (
+    CAT_AGENT,
+    CAT_PAYLOAD,
+    CAT_ROD,
+    CAT_WALL,
+    Scenario,
+    layout_column,
+    layout_slices,
+    line_angle_dist,
+    register_scenario,
+)
 
 R0 = 0.03333
 N_SLOTS = 14
@@ -69,7 +83,7 @@ class _LinkedPair(Scenario):
 
     # ------------------------------------------------------------------------------------------- building
     def _build_static(self) -> None:
-        sb = self.space.static_body
+        sb = self.world.static_body
         self.wall_shapes: list[pymunk.Shape] = []
         for x in (-BOUND, BOUND):
             self.wall_shapes.append(pymunk.Segment(sb, (x, -BOUND), (x, BOUND), 0.0))
@@ -89,8 +103,8 @@ class _LinkedPair(Scenario):
         for s in self.wall_shapes:
             s.elasticity, s.friction = 0.0, 0.0
             s.filter = pymunk.ShapeFilter(categories=CAT_WALL, mask=CAT_AGENT | CAT_ROD | CAT_PAYLOAD)
-        self.space.add(*self.wall_shapes)
-        self.space.collision_slop = 0.001
+        self.world.add(*self.wall_shapes)
+        self.world.collision_slop = 0.001
 
     def _make_rod_body(self) -> pymunk.Body:
         L = self.joint_length
@@ -103,7 +117,7 @@ class _LinkedPair(Scenario):
         self.rod = self._make_rod_body()
         self.rod.angle = rod_angle
         self.rod.position = tuple(center)
-        self.space.add(self.rod)
+        self.world.add(self.rod)
         self._add_rod_shapes()
         self.agents: list[pymunk.Body] = []
         self.agent_shapes: list[pymunk.Shape] = []
@@ -114,13 +128,13 @@ class _LinkedPair(Scenario):
             s = pymunk.Circle(b, r)
             s.elasticity, s.friction = 0.0, 0.0
             s.filter = pymunk.ShapeFilter(categories=CAT_AGENT, mask=CAT_WALL | CAT_AGENT)
-            self.space.add(b, s)
+            self.world.add(b, s)
             self.agents.append(b)
             self.agent_shapes.append(s)
         for b, end in zip(self.agents, ((-L / 2, 0.0), (L / 2, 0.0)), strict=True):
             j = pymunk.PivotJoint(self.rod, b, end, (0.0, 0.0))
             j.collide_bodies = False
-            self.space.add(j)
+            self.world.add(j)
 
     def _add_rod_shapes(self) -> None:
         pass
@@ -156,7 +170,7 @@ class _LinkedPair(Scenario):
         walls = set(self.wall_shapes)
         n = 0
         for s in self._contact_shapes():
-            n += sum(1 for q in self.space.shape_query(s) if q.shape in walls)
+            n += sum(q.shape in walls for q in self.world.shape_query(s))
         return n
 
     def _contact_shapes(self) -> list[pymunk.Shape]:
@@ -226,6 +240,7 @@ class _LinkedPair(Scenario):
         return prims
 
 
+@register_scenario
 class JointPassageSize(_LinkedPair):
     """Different Size Joint Passage (paper subsec:different_size_passage; scenarios.md §3).
 
@@ -283,6 +298,19 @@ class JointPassageSize(_LinkedPair):
         self.radii = (R0, 3 * R0)
         self.masses = (1.0, float(mass_ratio))
         self._layout_check(self.obs_layout, self.obs_dim)
+
+    def reference_policies(self, variant: str, std: float | None = None) -> list[nn.Module]:
+        """Heterogeneous: agent_0 (small) heads for the small gap, agent_1 (big) for the big one.
+
+        Homogeneous: one module carrying the rod to the horizontal heading that needs the least rotation, i.e.
+        it assigns the gaps by geometry, not size (right about half the time; otherwise the big agent jams in
+        the small gap).
+        """
+        kw: dict[str, Any] = {} if std is None else {"std": float(std)}
+        if self._check_variant(variant):
+            return [CarryPolicy(0, role=i, joint_length=self.joint_length, layout=self.obs_layout, **kw)
+                    for i in range(self.n_agents)]
+        return [CarryPolicy(0, role=-1, joint_length=self.joint_length, layout=self.obs_layout, **kw)] * self.n_agents
 
     def _build(self) -> None:
         rng = self.rng
@@ -345,6 +373,7 @@ class JointPassageSize(_LinkedPair):
         return self._finish_step(r, bool(np.all(self.positions()[:, 1] > WALL_HALF_T)), contacts)
 
     def state(self) -> dict[str, Any]:
+        """Common linked-pair state plus the two gaps' centres, the mid-wall angle and the agents' radii."""
         st = self._common_state()
         st.update(
             big_gap=self.c_big.copy(),
@@ -354,10 +383,12 @@ class JointPassageSize(_LinkedPair):
         )
         return st
 
-    def render_primitives(self):
+    def render_primitives(self) -> tuple[tuple[float, float, float, float], list[tuple]]:
+        """World bounds and drawing primitives (wall, gaps, agents, rod) for sim_bridge.render."""
         return (-1.1, 1.1, -1.1, 1.1), self._common_prims()
 
 
+@register_scenario
 class JointPassage(_LinkedPair):
     """Asymmetric Payload Joint Passage (paper subsec:asymm_payload_passage; scenarios.md §4).
 
@@ -424,6 +455,18 @@ class JointPassage(_LinkedPair):
         self.payload_offset = self.mass_position * self.joint_length / 2
         self._layout_check(self.obs_layout, self.obs_dim)
 
+    def reference_policies(self, variant: str, std: float | None = None) -> list[nn.Module]:
+        """Reference policy modules of ``variant`` ('het' or 'hom'), one per agent.
+
+        Heterogeneous: both agents run the carry controller, the one next to the payload (agent_1) with twice the
+        position gain (it drags 5 of the 8 kg). Homogeneous: the carry controller with equal gains.
+        """
+        kw: dict[str, Any] = {} if std is None else {"std": float(std)}
+        if self._check_variant(variant):
+            return [CarryPolicy(1, role=i, kp=6.0 if i == 0 else 12.0, joint_length=self.joint_length,
+                                layout=self.obs_layout, **kw) for i in range(self.n_agents)]
+        return [CarryPolicy(1, role=-1, joint_length=self.joint_length, layout=self.obs_layout, **kw)] * self.n_agents
+
     def _make_rod_body(self) -> pymunk.Body:
         L, mp, x = self.joint_length, self.mass_ratio, self.payload_offset
         m = 1.0 + mp
@@ -441,13 +484,14 @@ class JointPassage(_LinkedPair):
         pay.filter = pymunk.ShapeFilter(categories=CAT_PAYLOAD, mask=CAT_WALL)
         for s in (seg, pay):
             s.elasticity, s.friction = 0.0, 0.0
-        self.space.add(seg, pay)
+        self.world.add(seg, pay)
         self.payload_shape = pay
 
     def _contact_shapes(self) -> list[pymunk.Shape]:
         return [*self.agent_shapes, self.payload_shape]
 
     def payload_position(self) -> np.ndarray:
+        """World position [2] (m) of the payload on the rod."""
         return np.array(tuple(self.rod.local_to_world((self.payload_offset, 0.0))))
 
     def _build(self) -> None:
@@ -505,6 +549,7 @@ class JointPassage(_LinkedPair):
         return self._finish_step(r, rot_passed, contacts)
 
     def state(self) -> dict[str, Any]:
+        """Common linked-pair state plus the gap centre, the payload's position, mass ratio and offset."""
         st = self._common_state()
         st.update(
             gap=self.c_gap.copy(),
@@ -514,8 +559,135 @@ class JointPassage(_LinkedPair):
         )
         return st
 
-    def render_primitives(self):
+    def render_primitives(self) -> tuple[tuple[float, float, float, float], list[tuple]]:
+        """World bounds and drawing primitives (wall, gap, agents, rod, payload) for sim_bridge.render."""
         prims = self._common_prims()
         pp = self.payload_position()
         prims.append(("circle", pp[0], pp[1], self.payload_radius * 1.5, "payload", True))
         return (-1.1, 1.1, -1.1, 1.1), prims
+
+
+def _wrap(x: Tensor) -> Tensor:
+    return torch.remainder(x + math.pi, 2 * math.pi) - math.pi
+
+
+def _wrap_half(x: Tensor) -> Tensor:
+    """Wrap a line-angle difference to [-pi/2, pi/2]."""
+    return x - math.pi * torch.round(x / math.pi)
+
+
+class CarryPolicy(nn.Module):
+    """Rigid-linkage carry controller for the two passage tasks (memoryless, one agent's observation).
+
+    From its observation the agent reconstructs the rod centre c = p + (p_j - p)/2 and heading, picks a phase
+    (below the wall: place the rod below the gap at the crossing heading; crossing: drive north through the
+    gap; passed: carry to the goal), and computes its own set-point q = c + clampnorm(c_cmd - c, 0.25) +
+    L/2 R(delta) (p - c)/|p - c|, with delta = clamp(heading error, +-0.5 rad).
+    Force: clamp(kp (q - p) - kd v).
+    mode 0 = joint_passage_size, 1 = joint_passage; the observation is read by entry name from ``layout``
+    (default: that scenario's ``obs_layout``): pos, vel, pos_minus_goal, pos_minus_big_gap and
+    pos_minus_small_gap (mode 0) or pos_minus_gap (mode 1), cos/sin_goal_angle, other_pos_minus_pos.
+    role: -1 role-free (uses line angles only), 0 = agent_0, 1 = agent_1 (full rod heading known).
+    """
+
+    def __init__(
+        self,
+        mode: int,
+        role: int = -1,
+        kp: float = 6.0,
+        kd: float = 2.0,
+        std: float = 0.05,
+        joint_length: float = 0.52,
+        layout: list[tuple[str, int, int]] | None = None,
+    ):
+        super().__init__()
+        if mode not in (0, 1) or role not in (-1, 0, 1):
+            raise ValueError("mode must be 0/1 and role -1/0/1")
+        if layout is None:
+            layout = JointPassageSize.obs_layout if mode == 0 else JointPassage.obs_layout
+        gaps = ("pos_minus_big_gap", "pos_minus_small_gap") if mode == 0 else ("pos_minus_gap", "pos_minus_gap")
+        (self.p0, self.p1), (self.v0, self.v1), (self.g0, self.g1), (self.b0, self.b1), (self.s0, self.s1), \
+            (self.r0, self.r1) = layout_slices(layout, "pos", "vel", "pos_minus_goal", *gaps, "other_pos_minus_pos")
+        self.ca = layout_column(layout, "cos_goal_angle")
+        self.sa = layout_column(layout, "sin_goal_angle")
+        self.mode, self.role = int(mode), int(role)
+        self.kp, self.kd, self.std, self.half_len = (
+            float(kp),
+            float(kd),
+            float(std),
+            0.5 * float(joint_length),
+        )
+
+    def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """Observations [B, obs_dim] -> (mean, std), each [B, 2]: velocity command of the carry controller."""
+        p = obs[:, self.p0 : self.p1]
+        v = obs[:, self.v0 : self.v1]
+        g = p - obs[:, self.g0 : self.g1]
+        cb = p - obs[:, self.b0 : self.b1]
+        cs = p - obs[:, self.s0 : self.s1]
+        thg = torch.atan2(obs[:, self.sa], obs[:, self.ca])
+        rel = obs[:, self.r0 : self.r1]
+        c = p + 0.5 * rel
+        y_self = p[:, 1]
+        y_other = p[:, 1] + rel[:, 1]
+        ymin = torch.minimum(y_self, y_other)
+        ymax = torch.maximum(y_self, y_other)
+        # canonical line angle in [0, pi): the same value for both agents (rel and -rel), so they agree on the
+        # rotation sense even at the +-pi/2 tie of a vertical spawn
+        alpha = torch.remainder(torch.atan2(rel[:, 1], rel[:, 0]), math.pi)
+        if self.role == 0:
+            th_rod = torch.atan2(rel[:, 1], rel[:, 0])
+        else:
+            th_rod = torch.atan2(-rel[:, 1], -rel[:, 0])
+        zeros = torch.zeros_like(ymin)
+        ones = torch.ones_like(ymin)
+        e_post = _wrap_half(thg - alpha)
+        if self.mode == 0:
+            pc = 0.5 * (cb + cs)
+            th_mid = torch.atan2(cb[:, 1] - cs[:, 1], cb[:, 0] - cs[:, 0])
+            if self.role >= 0:
+                e_pre = _wrap(th_mid - th_rod)
+            else:
+                e_pre = _wrap_half(th_mid - alpha)
+            passed = ymin > 0.25
+            transit = ymin > -0.25
+            y_low, y_rot, x_lim, y_up, y_clear = -0.3, -0.6, 0.62, 0.45, 0.5
+            gate = ones
+        else:
+            pc = cb
+            e_pre = _wrap_half(0.5 * math.pi - alpha)
+            passed = ymin > 0.17
+            transit = (ymax > -0.145) & (torch.abs(e_pre) < 0.3) & (torch.abs(c[:, 0] - pc[:, 0]) < 0.05)
+            y_low, y_rot, x_lim, y_up, y_clear = -0.42, -0.55, 0.65, 0.45, 0.45
+            gate = torch.clamp((-c[:, 1] - 0.25) / 0.1, 0.0, 1.0)
+        # below the wall
+        big_err = torch.abs(e_pre) >= 0.25
+        cx_below = torch.where(big_err, torch.clamp(pc[:, 0], -x_lim, x_lim), pc[:, 0])
+        cy_below = torch.where(big_err, y_rot * ones, y_low * ones)
+        aligned = (
+            (torch.abs(e_pre) < 0.08)
+            & (torch.abs(c[:, 0] - pc[:, 0]) < 0.02)
+            & (torch.abs(c[:, 1] - y_low) < 0.05)
+        )
+        go = aligned | transit
+        cx_pre = torch.where(go, pc[:, 0], cx_below)
+        cy_pre = torch.where(go, y_up * ones, cy_below)
+        gate_pre = torch.where(go, ones, gate)
+        # after the wall
+        rot_post = torch.abs(e_post) > 0.25
+        cx_post = torch.where(rot_post, torch.clamp(g[:, 0], -x_lim, x_lim), g[:, 0])
+        cy_post = torch.where(rot_post, torch.clamp(g[:, 1], min=y_clear), g[:, 1])
+        cx = torch.where(passed, cx_post, cx_pre)
+        cy = torch.where(passed, cy_post, cy_pre)
+        err = torch.where(passed, e_post, e_pre)
+        gt = torch.where(passed, ones, gate_pre)
+        delta = torch.clamp(err, -0.5, 0.5) * gt + zeros
+        dc = torch.stack([cx, cy], dim=1) - c
+        dn = torch.linalg.vector_norm(dc, dim=1, keepdim=True)
+        dc = dc * torch.clamp(0.25 / (dn + 1e-9), max=1.0)
+        u = -rel / (torch.linalg.vector_norm(rel, dim=1, keepdim=True) + 1e-9)
+        cd, sd = torch.cos(delta), torch.sin(delta)
+        ur = torch.stack([cd * u[:, 0] - sd * u[:, 1], sd * u[:, 0] + cd * u[:, 1]], dim=1)
+        q = c + dc + self.half_len * ur
+        mean = torch.clamp(self.kp * (q - p) - self.kd * v, -1.0, 1.0)
+        return mean, torch.full_like(mean, self.std)

@@ -45,7 +45,8 @@ def _colour(key) -> tuple[int, int, int]:
         family, idx = key
         base = _PALETTE[idx % len(_PALETTE)]
         if family == "goal":
-            return tuple(int(0.55 * c + 0.45 * 255) for c in base)  # lighter tint of the agent colour
+            r, g, b = (int(0.55 * c + 0.45 * 255) for c in base)  # lighter tint of the agent colour
+            return r, g, b
         return base
     return _NAMED.get(key, (0, 0, 0))
 

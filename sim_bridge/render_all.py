@@ -42,6 +42,7 @@ def render_all(out_dir: str | Path, steps: int = 40, seed: int = 3, size: int = 
 
 
 def main(argv: list[str] | None = None) -> None:
+    """Command line: render every scenario's frames into ``out_dir``; prints the written paths."""
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("out_dir")
     ap.add_argument("--steps", type=int, default=40)

@@ -34,11 +34,15 @@ from typing import Any
 
 import numpy as np
 import pymunk
+import torch
+from torch import Tensor, nn
 
-from .core import Scenario, wrap_angle
+from .core import Scenario, layout_column, register_scenario, wrap_angle
 
 
+@register_scenario
 class Rowing(Scenario):
+    """Differential-steering boat (paper sec:control; scenarios.md §7): rowers on two sides turn a shared boat."""
     name = "rowing"
     act_dim = 1
     obs_dim = 5
@@ -56,6 +60,7 @@ class Rowing(Scenario):
     action_doc = (
         "1-D push in [-1, 1] along the boat heading; left rowers turn clockwise, right counter-clockwise"
     )
+    summary_info = {"mean_goals_reached": "goals_reached"}
 
     def __init__(
         self,
@@ -91,7 +96,7 @@ class Rowing(Scenario):
         self.torque = 0.0
 
     def torque_of(self, actions: np.ndarray) -> float:
-        """tau = sum_i lever * (2/n) * sigma_i * a_i (N m)."""
+        """Tau = sum_i lever * (2/n) * sigma_i * a_i (N m)."""
         a = np.clip(np.asarray(actions, dtype=float).reshape(self.n_agents), -1.0, 1.0)
         return float(np.sum(self.lever_arm * (2.0 / self.n_agents) * self.sides * a))
 
@@ -99,7 +104,7 @@ class Rowing(Scenario):
         self.boat = pymunk.Body(self.boat_mass, self.inertia)
         self.boat.angle = float(self.rng.uniform(-math.pi, math.pi))
         self.boat.position = (0.0, 0.0)
-        self.space.add(self.boat)
+        self.world.add(self.boat)
         self.goal_heading = float(self.rng.uniform(-math.pi, math.pi))
         self.goals_reached = 0
         self.torque = 0.0
@@ -135,6 +140,7 @@ class Rowing(Scenario):
 
     @property
     def success(self) -> bool:
+        """Whether the boat reached ``success_goals`` goal headings."""
         return self.goals_reached >= self.success_goals
 
     def rower_positions(self) -> np.ndarray:
@@ -151,6 +157,7 @@ class Rowing(Scenario):
         return np.array(out)
 
     def state(self) -> dict[str, Any]:
+        """Boat body, wrapped heading and goal heading (rad), torque (N m), rower sides and positions, step, done."""
         return {
             "boat": self._body_state(self.boat),
             "heading_wrapped": float(wrap_angle(self.boat.angle)),
@@ -163,7 +170,20 @@ class Rowing(Scenario):
             "done": self.done,
         }
 
-    def render_primitives(self):
+    def reference_policies(self, variant: str, std: float | None = None) -> list[nn.Module]:
+        """Reference policy modules of ``variant`` ('het' or 'hom'), one per agent.
+
+        Heterogeneous: left rowers push -clamp(k e), right rowers +clamp(k e) (e the heading error), saturated
+        +-1 when |e| > 1/k: two behavioural clusters at W2 distance 2. Homogeneous: every rower plays the left
+        rower's policy, so the pushes cancel and the boat never turns.
+        """
+        kw: dict[str, Any] = {} if std is None else {"std": float(std)}
+        if self._check_variant(variant):
+            return [RowingPolicy(float(self.sides[i]), layout=self.obs_layout, **kw) for i in range(self.n_agents)]
+        return [RowingPolicy(-1.0, layout=self.obs_layout, **kw)] * self.n_agents
+
+    def render_primitives(self) -> tuple[tuple[float, float, float, float], list[tuple]]:
+        """World bounds and drawing primitives (hull, rowers, heading arrows) for sim_bridge.render."""
         th = self.boat.angle
         fwd = np.array([math.cos(th), math.sin(th)])
         left = np.array([-math.sin(th), math.cos(th)])
@@ -185,3 +205,31 @@ class Rowing(Scenario):
 
 
 Rowing.__doc__ = __doc__
+
+
+class RowingPolicy(nn.Module):
+    """Rower on side ``side`` (-1 left, +1 right): mean = side * clamp(gain * e, -1, 1), e = wrap(theta_g - theta).
+
+    Reads ``cos_heading``, ``sin_heading``, ``cos_goal_heading``, ``sin_goal_heading`` of the layout (default
+    ``Rowing.obs_layout``); the boat torque is sum 0.1 (2/n) side_i a_i, so every rower pushes the boat towards
+    the goal heading.
+    """
+
+    def __init__(self, side: float, gain: float = 3.0, std: float = 0.05,
+                 layout: list[tuple[str, int, int]] | None = None):
+        super().__init__()
+        if side not in (-1.0, 1.0, -1, 1):
+            raise ValueError("side must be -1 (left) or +1 (right)")
+        layout = Rowing.obs_layout if layout is None else layout
+        self.ct = layout_column(layout, "cos_heading")
+        self.st = layout_column(layout, "sin_heading")
+        self.cg = layout_column(layout, "cos_goal_heading")
+        self.sg = layout_column(layout, "sin_goal_heading")
+        self.side, self.gain, self.std = float(side), float(gain), float(std)
+
+    def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """Observations [B, 5] -> (mean, std), each [B, 1]: the push side * clamp(gain * heading error, -1, 1)."""
+        ct, st, cg, sg = obs[:, self.ct], obs[:, self.st], obs[:, self.cg], obs[:, self.sg]
+        e = torch.atan2(sg * ct - cg * st, cg * ct + sg * st)
+        mean = (self.side * torch.clamp(self.gain * e, -1.0, 1.0)).unsqueeze(1)
+        return mean, torch.full_like(mean, self.std)

@@ -44,17 +44,21 @@ from typing import Any
 
 import numpy as np
 import pymunk
+import torch
+from torch import Tensor, nn
 
-from .core import CAT_AGENT, PIDVelocityController, Scenario
+from .core import CAT_AGENT, PIDVelocityController, Scenario, layout_slices, register_scenario
 
 
 def shield_factor(p_sheltered: np.ndarray, p_shield: np.ndarray) -> float:
-    """f = min(1 + sin(phi), 1), phi = bearing from shield to sheltered agent (scenarios.md §5.1)."""
+    """F = min(1 + sin(phi), 1), phi = bearing from shield to sheltered agent (scenarios.md §5.1)."""
     phi = math.atan2(p_sheltered[1] - p_shield[1], p_sheltered[0] - p_shield[0])
     return min(1.0 + math.sin(phi), 1.0)
 
 
+@register_scenario
 class WindFlocking(Scenario):
+    """Wind flocking (paper subsec:wind; scenarios.md §5): two agents in wind, one shields the other."""
     name = "wind_flocking"
     n_agents = 2
     obs_dim = 8
@@ -72,6 +76,7 @@ class WindFlocking(Scenario):
     f_range = 100.0
     obs_layout = [("pos", 0, 2), ("vel", 2, 4), ("other_pos_minus_pos", 4, 6), ("other_vel_minus_vel", 6, 8)]
     action_doc = "desired velocity [m/s], each component in [-0.5, 0.5]"
+    summary_info = {"mean_shield_factor": "mean_shield_factor"}
 
     def __init__(
         self,
@@ -125,7 +130,7 @@ class WindFlocking(Scenario):
             s = pymunk.Circle(b, r)
             s.elasticity, s.friction = 0.0, 0.0
             s.filter = pymunk.ShapeFilter(categories=CAT_AGENT, mask=CAT_AGENT)
-            self.space.add(b, s)
+            self.world.add(b, s)
             self.bodies.append(b)
         self.pid.reset()
         self.f_shield = shield_factor(self.positions()[0], self.positions()[1])
@@ -149,9 +154,11 @@ class WindFlocking(Scenario):
 
     # ----------------------------------------------------------------------------------------- task terms
     def positions(self) -> np.ndarray:
+        """Agent positions [2, 2] (m)."""
         return np.array([tuple(b.position) for b in self.bodies])
 
     def velocities(self) -> np.ndarray:
+        """Agent velocities [2, 2] (m/s)."""
         return np.array([tuple(b.velocity) for b in self.bodies])
 
     def _potentials(self) -> np.ndarray:
@@ -188,6 +195,7 @@ class WindFlocking(Scenario):
 
     @property
     def success(self) -> bool:
+        """Whether distance and velocity errors stayed below 0.1 on average over the last ``success_window`` steps."""
         h = getattr(self, "_hist", None)
         if not h or len(h) < self.success_window:
             return False
@@ -195,6 +203,7 @@ class WindFlocking(Scenario):
         return bool(a[:, 0].mean() < 0.1 and a[:, 1].mean() < 0.1)
 
     def state(self) -> dict[str, Any]:
+        """Agent bodies, wind speed, per-agent wind vectors, shield factor, roles, step count and done flag."""
         return {
             "agents": [self._body_state(b) for b in self.bodies],
             "wind": self.wind,
@@ -205,7 +214,18 @@ class WindFlocking(Scenario):
             "done": self.done,
         }
 
-    def render_primitives(self):
+    def reference_policies(self, variant: str, std: float | None = None) -> list[nn.Module]:
+        """Heterogeneous: agent_1 (the shield) moves 1 m ahead (north) of agent_0, agent_0 falls in 1 m behind it.
+
+        Homogeneous: one module keeping 1 m along the current bearing while tracking v* (no shielding).
+        """
+        kw: dict[str, Any] = {} if std is None else {"std": float(std)}
+        if self._check_variant(variant):
+            return [WindPolicy(role=i, layout=self.obs_layout, **kw) for i in range(self.n_agents)]
+        return [WindPolicy(role=-1, layout=self.obs_layout, **kw)] * self.n_agents
+
+    def render_primitives(self) -> tuple[tuple[float, float, float, float], list[tuple]]:
+        """World bounds and drawing primitives (link, agents, wind arrows) for sim_bridge.render."""
         p = self.positions()
         cx, cy = float(p[:, 0].mean()), float(p[:, 1].mean())
         prims: list[tuple] = [("line", p[0, 0], p[0, 1], p[1, 0], p[1, 1], "link", 1)]
@@ -231,3 +251,35 @@ class WindFlocking(Scenario):
 
 
 WindFlocking.__doc__ = __doc__
+
+
+class WindPolicy(nn.Module):
+    """Desired-velocity flocking controller: a = clamp(v* + 0.5 kp (position error), +-0.5) m/s.
+
+    role 1 (shield, agent_1): wants to be 1 m north of the other agent; role 0 (sheltered, agent_0): 1 m south
+    of it; role -1 (homogeneous): 1 m from the other along the current bearing. Reads ``other_pos_minus_pos``
+    of the layout (default ``WindFlocking.obs_layout``).
+    """
+
+    def __init__(self, role: int = -1, kp: float = 1.2, std: float = 0.02,
+                 layout: list[tuple[str, int, int]] | None = None):
+        super().__init__()
+        if role not in (-1, 0, 1):
+            raise ValueError("role must be -1, 0 or 1")
+        (self.d0, self.d1), = layout_slices(WindFlocking.obs_layout if layout is None else layout,
+                                            "other_pos_minus_pos")
+        self.role, self.kp, self.std = int(role), float(kp), float(std)
+
+    def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """Observations [B, 8] -> (mean, std), each [B, 2]: velocity command of this role's formation controller."""
+        dp = obs[:, self.d0 : self.d1]
+        if self.role == 1:
+            target = torch.tensor([0.0, -1.0], dtype=obs.dtype).expand_as(dp)
+        elif self.role == 0:
+            target = torch.tensor([0.0, 1.0], dtype=obs.dtype).expand_as(dp)
+        else:
+            target = dp / (torch.linalg.vector_norm(dp, dim=1, keepdim=True) + 1e-9)
+        err = dp - target
+        vstar = torch.tensor([0.0, 0.5], dtype=obs.dtype).expand_as(dp)
+        mean = torch.clamp(vstar + 0.5 * self.kp * err, -0.5, 0.5)
+        return mean, torch.full_like(mean, self.std)

@@ -1,5 +1,8 @@
-"""analyze on generated bags (no DDS): windows against an independent computation, CSV/JSON/PNG outputs,
-sqlite3 == mcap, central mode == PolicyEvaluation path, live comparison, every bad input."""
+"""analyze on generated bags (no DDS).
+
+Windows against an independent computation, CSV/JSON/PNG outputs, sqlite3 == mcap, central mode == PolicyEvaluation
+path, live comparison, every bad input.
+"""
 
 from __future__ import annotations
 
@@ -18,8 +21,8 @@ sys.path.insert(0, str(Path(__file__).parent / "peers"))
 
 from bag_synth import ClosedFormPolicy, make_torchscript_policy, write_team_bag  # noqa: E402
 
-from snd_monitor.tools.analyze import CSV_COLUMNS, main  # noqa: E402
 from snd_monitor.core.diversity import behavioral_distance_matrix, snd  # noqa: E402
+from snd_monitor.tools.analyze import CSV_COLUMNS, main  # noqa: E402
 
 W, S = 40, 10
 
@@ -74,8 +77,10 @@ def test_csv_has_the_columns_and_windows_match_an_independent_computation(analys
 
 
 def test_whole_bag_snd_has_the_closed_form(tmp_path):
-    """Closed-form policies whose means differ by constant offsets (std equal per pair difference known):
-    W2(i, j) = sqrt(sum_k (off_i - off_j)^2 + sum_k (std_i - std_j)^2) for every observation."""
+    """Closed-form policies whose means differ by constant offsets (std equal per pair difference known).
+
+    W2(i, j) = sqrt(sum_k (off_i - off_j)^2 + sum_k (std_i - std_j)^2) for every observation.
+    """
     path = tmp_path / "cf"
     write_team_bag(path, "mcap", n_agents=3, steps=30, action_dim=2)
     assert _run([path, "--out", tmp_path / "o"]) == 0
@@ -250,11 +255,14 @@ def _outputs(dest: Path) -> dict:
 
 
 def test_vectorised_join_gives_the_outputs_of_the_per_entry_path(bags, tmp_path, monkeypatch):
-    """A clean bag (vectorised column decode + SampleAssembler.add_clean) and the fixture bag with a NaN entry
+    """The column fast path gives byte-identical outputs to the per-entry join and the message-by-message decode.
+
+    A clean bag (vectorised column decode + SampleAssembler.add_clean) and the fixture bag with a NaN entry
     and an undecodable message (add_clean declines): snd.csv, summary.json and live_vs_recomputed.csv are
-    byte-identical to the per-entry join on the columns and to the message-by-message decode."""
-    from snd_monitor.tools import analyze
+    byte-identical to the per-entry join on the columns and to the message-by-message decode.
+    """
     from snd_monitor.core.sampling import SampleAssembler
+    from snd_monitor.tools import analyze
 
     clean = tmp_path / "clean"
     write_team_bag(clean, "mcap", n_agents=4, steps=230, with_snd=True, wind_at=120, window=W, stride=S)
@@ -283,3 +291,36 @@ def test_vectorised_join_gives_the_outputs_of_the_per_entry_path(bags, tmp_path,
         assert results[name, "vectorised"] == results[name, "per_entry"] == results[name, "per_message"]
     summary = json.loads(results["faults", "vectorised"]["summary.json"])["bags"][0]
     assert summary["counts"]["rejected"] and summary["problems"]  # the faults were seen, not skipped
+
+
+def test_an_impostor_on_a_policy_topic_is_refused_as_the_monitor_does(tmp_path):
+    """Issue 10.5: a message with agent_id "impostor" on /agent_0/policy_evaluation adds no agent.
+
+    It is counted (the monitor's whole-message rule, same code) and listed.
+    """
+    from snd_monitor.io.bag import POLICY_EVALUATION, BagReader, BagWriter
+
+    src = tmp_path / "clean"
+    info = write_team_bag(src, "mcap", n_agents=3, steps=60)
+    bag = tmp_path / "impostor"
+    with BagReader(src) as reader, BagWriter(bag, storage="mcap") as writer:
+        for t, i in reader.topics.items():
+            writer.add_topic(t, i.msgtype, qos=i.qos)
+        ts = writer.typestore
+        PE, AD = ts.types[POLICY_EVALUATION], ts.types["snd_msgs/msg/ActionDistribution"]
+        stamp = ts.types["builtin_interfaces/msg/Time"](sec=0, nanosec=0)
+        fake = PE(header=ts.types["std_msgs/msg/Header"](stamp=stamp, frame_id=""), agent_id="impostor",
+                  distributions=[AD(observed_agent_id=a, observation_step=s, mean=np.zeros(2, np.float32),
+                                    std=np.ones(2, np.float32)) for s in range(60) for a in info["agents"]])
+        for n, (topic, t_ns, raw) in enumerate(reader.messages()):
+            writer.write(topic, t_ns, raw)
+            if n == 10:
+                writer.write("/agent_0/policy_evaluation", t_ns + 1, fake)
+    dest = tmp_path / "out"
+    assert _run([bag, "--out", dest, "--window", W, "--stride", S]) == 0
+    summary = json.loads((dest / "summary.json").read_text())["bags"][0]
+    assert summary["agent_ids"] == info["agents"]
+    assert summary["counts"]["refused_messages"] == {"malformed": 1}
+    assert summary["counts"]["rejected"] == {"malformed": 180}
+    assert any("impostor" in p for p in summary["problems"])
+    assert summary["samples"] == len(info["samples"])

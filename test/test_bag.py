@@ -1,5 +1,8 @@
-"""snd_monitor.io.bag: typestore (bag definitions first, shipped snd_msgs fallback), tolerant reading of sqlite3 /
-mcap / bare .mcap / damaged bags, the numpy PolicyEvaluation decoder against rosbags, writing v9 bags."""
+"""snd_monitor.io.bag.
+
+Typestore (bag definitions first, shipped snd_msgs fallback), tolerant reading of sqlite3 / mcap / bare .mcap / damaged
+bags, the numpy PolicyEvaluation decoder against rosbags, writing v9 bags.
+"""
 
 from __future__ import annotations
 
@@ -119,8 +122,11 @@ def test_fast_decoder_rejects_malformed_bytes():
 
 
 def test_column_decoder_equals_the_per_message_decoder():
-    """Templated groups (same size, same ids), same-size payloads with other ids or a corrupted length field,
-    undecodable and short groups: every message's columns equal decode_policy_evaluation (or its error)."""
+    """Every message's columns equal decode_policy_evaluation (or its error).
+
+    Templated groups (same size, same ids), same-size payloads with other ids or a corrupted length field,
+    undecodable and short groups.
+    """
     ts = snd_typestore()
     rng = np.random.default_rng(4)
     raws = []
@@ -314,3 +320,87 @@ def test_writer_records_version_9_and_qos(tmp_path):
         BagWriter(path, "mcap")  # never overwrites
     with pytest.raises(ValueError):
         BagWriter(tmp_path / "other", "rosbag1")
+
+
+def _floats(path: Path) -> list[float]:
+    with BagReader(path) as r:
+        return [r.deserialize(raw, "std_msgs/msg/Float64").data for _t, _ns, raw in r.messages()]
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_flushed_messages_are_on_disk_before_close(tmp_path, storage):
+    """What flush() wrote is readable from a copy of the directory taken while the writer is still open.
+
+    That copy is the state a SIGKILL leaves; what was written after the last flush may be missing, nothing else.
+    """
+    path = tmp_path / "open"
+    w = BagWriter(path, storage)
+    try:
+        w.add_topic("/x", "std_msgs/msg/Float64")
+        make = w.typestore.types["std_msgs/msg/Float64"]
+        for i in range(30):
+            w.write("/x", 1000 + i, make(data=float(i)))
+        w.flush()
+        for i in range(30, 40):
+            w.write("/x", 1000 + i, make(data=float(i)))  # not flushed
+        snapshot = tmp_path / "snapshot"
+        shutil.copytree(path, snapshot)
+    finally:
+        w.close()
+    assert not (snapshot / "metadata.yaml").exists()
+    got = _floats(snapshot)
+    assert got[:30] == [float(i) for i in range(30)] and got == [float(i) for i in range(len(got))], got
+    assert _floats(path) == [float(i) for i in range(40)]
+
+
+def test_writer_flushes_by_itself_after_flush_bytes(tmp_path, monkeypatch):
+    import snd_monitor.io.bag as bag_module
+
+    monkeypatch.setattr(bag_module, "FLUSH_BYTES", 200)
+    path = tmp_path / "auto"
+    w = BagWriter(path, "sqlite3")
+    try:
+        w.add_topic("/x", "std_msgs/msg/Float64")
+        make = w.typestore.types["std_msgs/msg/Float64"]
+        for i in range(20):  # 12 CDR bytes each: a flush every 17 messages
+            w.write("/x", 1000 + i, make(data=float(i)))
+        snapshot = tmp_path / "snapshot"
+        shutil.copytree(path, snapshot)
+    finally:
+        w.close()
+    assert len(_floats(snapshot)) >= 17
+
+
+def test_hot_sqlite_journal_is_rolled_back_on_a_copy(tmp_path):
+    """A writer killed during a commit (every page written, journal not yet deleted) leaves a hot journal.
+
+    The reader rolls it back on a private copy and reads the last complete commit, never the half-committed file.
+    """
+    path = tmp_path / "hot"
+    with BagWriter(path, "sqlite3") as w:
+        w.add_topic("/x", "std_msgs/msg/Float64")
+        make = w.typestore.types["std_msgs/msg/Float64"]
+        for i in range(50):
+            w.write("/x", 1000 + i, make(data=float(i)))
+    (path / "metadata.yaml").unlink()
+    db3 = path / "hot.db3"
+    killed = tmp_path / "killed"
+    killed.mkdir()
+    con = sqlite3.connect(db3, isolation_level=None)
+    try:
+        con.execute("PRAGMA synchronous=OFF")  # journal header says 'every record counts' (nRec = -1)
+        con.execute("BEGIN")
+        con.execute("DELETE FROM messages WHERE id <= 20")
+        con.executemany("INSERT INTO messages (topic_id, timestamp, data) VALUES (1, ?, ?)",
+                        [(5000 + i, b"\x00\x01\x00\x00" + bytes(8)) for i in range(3000)])
+        shutil.copyfile(db3.with_name("hot.db3-journal"), killed / "hot.db3-journal")  # every original page
+        con.execute("COMMIT")
+        shutil.copyfile(db3, killed / "hot.db3")  # every new page: the kill came just before the journal went
+    finally:
+        con.close()
+    before = (killed / "hot.db3").read_bytes()
+    with BagReader(killed) as r:
+        got = [r.deserialize(raw, "std_msgs/msg/Float64").data for _t, _ns, raw in r.messages()]
+        assert any("rolled back" in p for p in r.problems), r.problems
+    assert got == [float(i) for i in range(50)], (len(got), got[:5])
+    assert (killed / "hot.db3").read_bytes() == before and (killed / "hot.db3-journal").exists(), "bag modified"

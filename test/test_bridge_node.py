@@ -1,5 +1,8 @@
-"""The sim_bridge node over real DDS: lockstep with real policy_nodes reaches step N with every step's observations
-published exactly once; a bad action is rejected and counted and the sim goes on; bad parameters fail clearly."""
+"""The sim_bridge node over real DDS.
+
+Lockstep with real policy_nodes reaches step N with every step's observations published exactly once; a bad action is
+rejected and counted and the sim goes on; bad parameters fail clearly.
+"""
 
 from __future__ import annotations
 
@@ -89,8 +92,10 @@ def test_lockstep_with_real_policy_nodes_publishes_every_step_once(n_agents, tmp
 
 
 def test_realtime_mode_holds_the_last_action_and_applies_live_wind(tmp_path, rclpy_node):
-    """Realtime mode steps at the given rate with no actions at all (zero-order hold of zeros) and the `wind`
-    parameter changes the disturbance while running."""
+    """Realtime mode steps at the given rate with no actions at all (zero-order hold of zeros).
+
+    The `wind` parameter changes the disturbance while running.
+    """
     require_workspace()
     import rclpy
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
@@ -126,8 +131,12 @@ def test_realtime_mode_holds_the_last_action_and_applies_live_wind(tmp_path, rcl
 
 
 @pytest.mark.parametrize("params, message", [
-    (["-p", "scenario:=warehouse"], "scenario 'warehouse' unknown"),
-    (["-p", "mode:=turbo"], "mode must be"),
+    (["-p", "scenario:=warehouse"], "parameter 'scenario' must be one of"),
+    (["-p", "mode:=turbo"], "parameter 'mode' must be one of"),
+    (["-p", "scenario:=navigation", "-p", 'scenario_args:="{n_agent: 3}"'], "did you mean 'n_agents'"),
+    (["-p", "scenario:=navigation", "-p", 'scenario_args:="{n_agents: four}"'], "parameter 'n_agents' must be int"),
+    (["-p", "rate:=-1.0"], "parameter 'rate' must be double in [0, 10000]"),
+    (["-p", "mode:=realtime", "-p", "rate:=0"], "rate must be > 0 in realtime mode"),
     (["-p", "rate:=abc"], "parameter 'rate' must be double"),
     (["-p", "disturbance_schedule:=10:gravity=3"], "unknown key 'gravity'"),
     (["-p", "scenario:=rowing", "-p", "disturbance_schedule:=10:wind=3"], "has no wind"),

@@ -1,6 +1,7 @@
 """`demo --duration 20` exits 0, leaves a bag, a CSV with rows and the figures, and kills every process it started.
 
-(A 40-step window, so that a slow machine still has windows that lie wholly in the merged-goal phase.)"""
+(A 40-step window, so that a slow machine still has windows that lie wholly in the merged-goal phase.)
+"""
 
 from __future__ import annotations
 

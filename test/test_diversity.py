@@ -400,7 +400,7 @@ def test_matrix_single_observation_and_single_agent():
 
 
 def test_matrix_accepts_torch_tensors():
-    torch = pytest.importorskip("torch")  # torch is part of the venv (docs/HELPERS.md)
+    import torch
     mean = torch.tensor([[[-1.0], [1.0]]], dtype=torch.float32)
     std = torch.zeros_like(mean)
     np.testing.assert_array_equal(behavioral_distance_matrix(mean, std), [[0.0, 2.0], [2.0, 0.0]])

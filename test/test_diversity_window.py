@@ -329,8 +329,11 @@ def _batches(rng, total, max_batch):
 
 @pytest.mark.parametrize("metric", ["wasserstein", "hellinger", "symmetric_kl", "mean_l2"])
 def test_add_many_equals_repeated_add_with_evictions_joins_and_leaves(metric):
-    """Random batches (1..40 samples) vs the same samples one by one: same content, counters, agents, steps,
-    matrix to 1e-12 relative; agents join (new ids in a batch) and leave (remove_agent between batches)."""
+    """Random batches (1..40 samples) vs the same samples one by one.
+
+    Same content, counters, agents, steps, matrix to 1e-12 relative; agents join (new ids in a batch) and leave
+    (remove_agent between batches).
+    """
     rng = np.random.default_rng(30)
     pool = [f"r{i}" for i in range(7)]
     one = DiversityWindow(metric, max_age_steps=25, max_samples=120)

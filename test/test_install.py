@@ -1,5 +1,7 @@
-"""After the colcon build, every executable sits where `ros2 run` looks (ament index prefix + lib/<pkg>/), and
-starts: it answers --help (argparse tools) or shuts down cleanly on SIGINT (nodes)."""
+"""After the colcon build, every executable sits where `ros2 run` looks (ament index prefix + lib/<pkg>/), and starts.
+
+It answers --help (argparse tools) or shuts down cleanly on SIGINT (nodes).
+"""
 
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from ros_helpers import REPO, Proc, executable, require_workspace, ros_env
+from ros_helpers import REPO, Proc, executable, require_workspace, ros_env, wait_for
 
 
 def declared_executables() -> dict[str, str]:
@@ -21,8 +23,11 @@ def declared_executables() -> dict[str, str]:
     raise AssertionError("EXECUTABLES not found in setup.py")
 
 
-CLI_TOOLS = {"analyze", "record", "demo", "reproduce"}
-NODES = {"policy_node", "monitor", "sim_bridge"}
+CLI_TOOLS = {"analyze", "record", "demo", "reproduce", "evaluate", "train", "import_policy"}
+NODES = {"policy_node", "policy_host", "monitor", "sim_bridge"}
+#: A line each node logs once it is up (constructed, about to spin).
+READY = {"policy_node": "policy_node agent_0:", "policy_host": "", "monitor": "snd monitor: agents",
+         "sim_bridge": "agents, obs_dim"}
 
 
 def test_every_declared_executable_is_a_cli_tool_or_a_node():
@@ -53,17 +58,24 @@ def test_cli_tool_answers_help(name):
 def test_node_starts_and_stops_cleanly_on_sigint(name, tmp_path):
     require_workspace()
     args = [executable(name)]
-    if name == "policy_node":
+    if name in ("policy_node", "policy_host"):
         from sim_bridge.policies import export_reference_policies
 
         policy = export_reference_policies("navigation", "heterogeneous", tmp_path, n_agents=2)[0]
-        args += ["--ros-args", "-p", "agent_id:=agent_0", "-p", f"policy:={policy}", "-p", "team:=['agent_1']"]
+        if name == "policy_node":
+            args += ["--ros-args", "-p", "agent_id:=agent_0", "-p", f"policy:={policy}", "-p", "team:=['agent_1']"]
+        else:
+            args += ["--ros-args", "-p", "agents:=['agent_0','agent_1']", "-p", f"policy_dir:={tmp_path}"]
     proc = Proc(args, log=tmp_path / f"{name}.log")
     try:
-        time.sleep(4.0)
+        # SIGINT once the node is up (its first log line), not after a fixed time: a loaded machine takes
+        # seconds to import torch, and a signal during the import is Python's, not the node's
+        wait_for(lambda: proc.popen.poll() is not None or READY[name] in proc.output() and proc.output(), 60,
+                 what=f"{name} to start")
+        time.sleep(1.0)
         assert proc.popen.poll() is None, f"{name} died at startup:\n{proc.output()}"
         code = proc.interrupt(timeout=15)
-        assert code in (0, -2, 130), f"{name} exit code {code}:\n{proc.output()}"
+        assert code == 0, f"{name} exit code {code}:\n{proc.output()}"
         assert "Traceback" not in proc.output(), proc.output()
     finally:
         proc.stop()
@@ -71,8 +83,11 @@ def test_node_starts_and_stops_cleanly_on_sigint(name, tmp_path):
 
 @pytest.mark.parametrize("preset, expected", [(None, "LOCALHOST"), ("SUBNET", "SUBNET")])
 def test_env_script_gives_a_working_shell_and_respects_the_callers_discovery_range(preset, expected):
-    """`. scripts/env.sh` in a clean bash: rclpy, snd_msgs, snd_monitor and sim_bridge import, the executables are
-    on PATH, and ROS_AUTOMATIC_DISCOVERY_RANGE is LOCALHOST only when the caller had not chosen."""
+    """`. scripts/env.sh` in a clean bash.
+
+    rclpy, snd_msgs, snd_monitor and sim_bridge import, the executables are on PATH, and
+    ROS_AUTOMATIC_DISCOVERY_RANGE is LOCALHOST only when the caller had not chosen.
+    """
     require_workspace()
     env = {k: v for k, v in ros_env().items()
            if not k.startswith(("AMENT_", "COLCON_", "CMAKE_", "VIRTUAL_ENV", "PYTHONPATH", "_ROS_WHEELS",

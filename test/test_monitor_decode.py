@@ -61,9 +61,11 @@ def test_ragged_empty_and_broken_payloads():
 
 
 def test_layout_cache_reads_what_the_decoder_reads():
-    """The monitor's per-stream layout cache (cdr.EvaluationLayoutCache) on a stream of rclpy payloads: same-layout
-    payloads come from the cache and equal cdr.decode_policy_evaluation_batch; other ids, lengths, frame ids,
-    ragged or broken payloads miss the cache (None), so the decoder handles them."""
+    """The monitor's per-stream layout cache (cdr.EvaluationLayoutCache) on a stream of rclpy payloads.
+
+    Same-layout payloads come from the cache and equal cdr.decode_policy_evaluation_batch; other ids, lengths, frame
+    ids, ragged or broken payloads miss the cache (None), so the decoder handles them.
+    """
     require_workspace()
     from rclpy.serialization import serialize_message
 
@@ -103,3 +105,19 @@ def test_layout_cache_reads_what_the_decoder_reads():
         np.testing.assert_array_equal(std, ref.std)
         assert mean.dtype == np.float32
     assert hits >= 30 and misses >= 30
+
+
+@pytest.mark.parametrize("frame_id,agent_id,count", [("", "a", 0), ("map", "agent_12", 3), ("odom_f", "robots/x", 70)])
+def test_peek_entry_count_reads_the_declared_count_without_decoding(frame_id, agent_id, count):
+    """The size check before decoding (max_entries): the declared count, in O(1), equal to rclpy's."""
+    require_workspace()
+    from rclpy.serialization import serialize_message
+
+    from snd_monitor.io.cdr import CdrError, peek_entry_count
+
+    raw = serialize_message(make(agent_id, [("o", s, [1.0], [0.5]) for s in range(count)], frame_id=frame_id))
+    assert peek_entry_count(raw) == count
+    with pytest.raises(CdrError):
+        peek_entry_count(raw[:14])
+    with pytest.raises(CdrError):
+        peek_entry_count(b"\x00\x00" + raw[2:])

@@ -179,7 +179,8 @@ def test_unknown_observed_agent_and_malformed_messages(session):
     report = team.wait_final(N_STEPS - 1, 4 * N_STEPS)
     assert_report_matches(team.good, report)
     vals = team.wait_diag("rejected_unknown_observed_agent", str(N_STEPS // 5))
-    assert vals["rejected_malformed"] == str(2 * (N_STEPS // 10))
+    # counted per entry: 4 entries of each impostor message, 1 of each message with unequal mean/std lengths
+    assert vals["rejected_malformed"] == str((4 + 1) * (N_STEPS // 10))
 
 
 def test_duplicate_evaluations_are_rejected(session):
@@ -264,7 +265,7 @@ def test_silent_robot_is_dropped_then_rejoins(session):
         team.publish_step(step)
         step += 1
     report = team.wait_final(step - 1, 4 * WINDOW)
-    assert report.first_step > back and list(report.agent_ids)[-1] == quiet
+    assert report.first_step > back and list(report.agent_ids) == team.agents  # a new window, team order
     assert_report_matches(team.good, report)
     vals = team.wait_diag("silent", "")
     assert diagnostics_level(team.diagnostics[-1], f"snd_monitor: agent {quiet}") == b"\x00"

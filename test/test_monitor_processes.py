@@ -78,8 +78,10 @@ class Recorder:
         self.step += 1
 
     def matching_report(self, agent_ids, after_step):
-        """Newest report over exactly ``agent_ids`` (any order) whose window starts after ``after_step`` and whose
-        samples the recorder can rebuild (all evaluations seen)."""
+        """Newest report over exactly ``agent_ids`` (any order) rebuildable from the recording.
+
+        Its window starts after ``after_step`` and the recorder saw all its evaluations.
+        """
         for report in reversed(self.reports):
             if sorted(report.agent_ids) == sorted(agent_ids) and report.first_step > after_step:
                 _, count = rebuild_from_evaluations(self.evaluations, report)
@@ -155,7 +157,8 @@ def test_separate_processes_with_a_policy_killed_and_restarted(tmp_path):
                            "reports with the restarted policy")
         report = rec.matching_report(AGENTS, back)
         assert_report_matches(rec.evaluations, report)
-        assert list(report.agent_ids)[-1] == AGENTS[2]  # it rejoined the window as a new agent
+        # the rejoin started a new window over the whole team, rows in team order
+        assert list(report.agent_ids) == AGENTS
     finally:
         session.close()
         for p in [*procs, monitor, restarted]:
@@ -165,8 +168,10 @@ def test_separate_processes_with_a_policy_killed_and_restarted(tmp_path):
 
 
 @pytest.mark.parametrize("exe,args,message", [
-    ("monitor", ["-p", "window:=0"], "parameter 'window' must be >= 1"),
+    ("monitor", ["-p", "window:=0"], "parameter 'window' must be int in [1, 100000]"),
     ("monitor", ["-p", "window:=abc"], "parameter 'window' must be int"),
+    ("monitor", ["-p", "max_pending_steps:=1e11"], "parameter 'max_pending_steps' must be int"),
+    ("monitor", ["-p", "diagnostics_period:=1e-9"], "parameter 'diagnostics_period' must be double in [0.05, 3600]"),
     ("monitor", ["-p", "metric:=kl"], "parameter 'metric' must be one of"),
     ("monitor", ["-p", "agents:=[a0,3x]"], "is not a valid agent id"),
     ("policy_node", ["-p", "policy:=/nonexistent/p.pt"], "policy file /nonexistent/p.pt not found"),

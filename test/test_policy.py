@@ -13,7 +13,14 @@ import pytest
 import torch
 import yaml
 
-from snd_monitor.core.policy import Policy, load_policy
+from snd_monitor.core.policy import (
+    InvalidPolicyOutputError,
+    ObsDimMismatchError,
+    Policy,
+    PolicyError,
+    ScaleMapping,
+    load_policy,
+)
 
 
 class AffineGaussian(torch.nn.Module):
@@ -63,10 +70,10 @@ def test_torchscript_declared_dims_and_batched_output(tmp_path):
 
 def test_dimension_mismatch_is_a_clear_error(tmp_path):
     policy = load_policy(save_script(AffineGaussian(7, 2, seed=2), tmp_path / "seven.pt"))
-    with pytest.raises(ValueError, match=r"policy seven.pt expects obs_dim 7, observations have 5"):
+    with pytest.raises(ObsDimMismatchError, match=r"policy seven.pt expects obs_dim 7, observations have 5"):
         policy.check_obs_dim(5)
     policy.check_obs_dim(7)
-    with pytest.raises(ValueError, match="expects obs_dim 7, observations have 5"):
+    with pytest.raises(ObsDimMismatchError, match="expects obs_dim 7, observations have 5"):
         policy(np.zeros((3, 5), np.float32))
 
 
@@ -93,8 +100,9 @@ def test_one_forward_per_batch():
     assert calls == [16]
 
 
-@pytest.mark.parametrize("bad,match", [(float("nan"), "non-finite"), (-0.5, "negative std")])
-def test_bad_policy_outputs_are_rejected(tmp_path, bad, match):
+@pytest.mark.parametrize("bad,match,detail", [(float("nan"), "non-finite", "non_finite"),
+                                               (-0.5, "negative std", "negative_std")])
+def test_bad_policy_outputs_are_rejected(tmp_path, bad, match, detail):
     class Bad(torch.nn.Module):
         def __init__(self, value: float):
             super().__init__()
@@ -102,12 +110,15 @@ def test_bad_policy_outputs_are_rejected(tmp_path, bad, match):
 
         def forward(self, obs):
             std = torch.ones_like(obs[:, :2])
-            std[1, 0] = self.value
+            std[-1, 0] = self.value
             return obs[:, :2], std
 
     policy = load_policy(save_script(Bad(bad), tmp_path / "bad.pt"))
-    with pytest.raises(ValueError, match=rf"{match}.*rows \[1\]"):
+    with pytest.raises(InvalidPolicyOutputError, match=rf"{match}.*rows \[2\]") as info:
         policy(np.ones((3, 4), np.float32))
+    assert (info.value.reason, info.value.detail) == ("invalid_policy_output", detail)
+    policy.check_obs_dim(4)  # the probe checks shapes only: a NaN on zeros is not an obs_dim problem
+    assert (policy.obs_dim, policy.action_dim) == (4, 2)
 
 
 def test_wrong_return_shape_is_rejected(tmp_path):
@@ -116,7 +127,7 @@ def test_wrong_return_shape_is_rejected(tmp_path):
             return obs
 
     policy = load_policy(save_script(OneOutput(), tmp_path / "one.pt"))
-    with pytest.raises(ValueError, match=r"must return \(mean, std\)"):
+    with pytest.raises(InvalidPolicyOutputError, match=r"must return the pair \(mean, std\)"):
         policy(np.ones((2, 3), np.float32))
 
 
@@ -147,8 +158,9 @@ def test_mlp_checkpoint_with_yaml_next_to_it(tmp_path):
     obs = np.random.default_rng(1).normal(size=(5, 6))
     mean, std = policy(obs)
     out = _mlp_numpy(state, obs, "", np.tanh)
-    # default scale mapping biased_softplus_1.0: softplus(x + ln(e - 1)), so f(0) = 1; floor 1e-4
-    ref_std = np.maximum(_softplus(out[:, 2:] + math.log(math.e - 1.0)), 1e-4)
+    # default scale mapping biased_softplus_1.0 (tensordict): softplus(x + inv_softplus(1 - 0.01)) + 0.01,
+    # so f(0) = 1 and f > 0.01; floor 1e-4
+    ref_std = np.maximum(_softplus(out[:, 2:] + math.log(math.expm1(0.99))) + 0.01, 1e-4)
     np.testing.assert_allclose(mean, out[:, :2], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(std, ref_std, rtol=1e-5, atol=1e-5)
     zero_std = Policy(policy.module, "x")(np.zeros((1, 6)))[1]
@@ -208,3 +220,103 @@ def test_architecture_errors_are_clear(tmp_path):
     (tmp_path / "broken.yaml").write_text("type: [mlp\n")
     with pytest.raises(ValueError, match="does not parse"):
         load_policy(tmp_path / "w.pt", arch=tmp_path / "broken.yaml")
+
+
+# -- output errors are named (issue 10 item 11) ----------------------------------------------------------------
+
+
+class WrongBatch(torch.nn.Module):
+    """Returns one row whatever the batch: a policy bug, not an observation-size problem."""
+
+    def forward(self, obs):
+        return obs[:1, :2], obs[:1, :2].abs() + 1
+
+
+class RaisesOnWide(torch.nn.Module):
+    """Takes obs_dim 3 (declared) but raises inside forward for a batch of more than 2 rows."""
+
+    def __init__(self):
+        super().__init__()
+        self.obs_dim, self.action_dim = 3, 2
+
+    def forward(self, obs):
+        if obs.shape[0] > 2:
+            raise RuntimeError("internal policy failure")
+        return obs[:, :2], obs[:, :2].abs() + 1
+
+
+def test_wrong_batch_size_is_an_invalid_output_not_an_obs_dim_mismatch(tmp_path):
+    policy = load_policy(save_script(WrongBatch(), tmp_path / "batch.pt"))
+    with pytest.raises(InvalidPolicyOutputError, match=r"returned 1 rows for 4 observations") as info:
+        policy(np.ones((4, 3), np.float32))
+    assert (info.value.reason, info.value.detail) == ("invalid_policy_output", "batch_size")
+    policy.check_obs_dim(3)  # a probe of one row cannot see it; the shape is right
+    with pytest.raises(InvalidPolicyOutputError):
+        policy(np.ones((5, 3), np.float32), check=False)
+
+
+def test_forward_that_raises_with_the_right_obs_dim_is_an_invalid_output(tmp_path):
+    policy = load_policy(save_script(RaisesOnWide(), tmp_path / "raises.pt"))
+    policy(np.ones((2, 3), np.float32))
+    with pytest.raises(InvalidPolicyOutputError, match="internal policy failure") as info:
+        policy(np.ones((3, 3), np.float32))
+    assert info.value.detail == "forward_raised"
+    with pytest.raises(ObsDimMismatchError) as info:
+        policy(np.ones((2, 4), np.float32))
+    assert info.value.reason == "obs_dim_mismatch"
+    assert all(issubclass(c, (PolicyError, ValueError)) for c in (InvalidPolicyOutputError, ObsDimMismatchError))
+
+
+# -- scale mappings: tensordict 0.15.7 tensordict/nn/utils.py, exactly (issue 15) ----------------------------
+
+TORCHRL_MAPPINGS = ["softplus", "exp", "relu", "none", "expln", "biased_softplus", "biased_softplus_1.0",
+                    "biased_softplus_2.0_0.1", "biased_softplus_0.5_0.001", "biased_softplus_0.005",
+                    "biased_softplus_1e-3_0"]
+
+
+def _numpy_mapping(name: str, x: np.ndarray) -> np.ndarray:
+    """Independent float64 transcription of tensordict's mappings (inv_softplus clamps expm1 at 1e-6)."""
+    if name.startswith("biased_softplus"):
+        parts = (name + ("_1.0" if name == "biased_softplus" else "")).split("_")[2:]
+        bias, min_val = float(parts[0]), float(parts[1]) if len(parts) == 2 else 0.01
+        return _softplus(x + math.log(max(math.expm1(bias - min_val), 1e-6))) + min_val
+    return {"softplus": _softplus, "exp": np.exp, "relu": lambda v: np.maximum(v, 0), "none": lambda v: v,
+            "expln": lambda v: np.where(v <= 0, np.exp(np.minimum(v, 0)), np.log1p(np.maximum(v, 0)) + 1)}[name](x)
+
+
+@pytest.mark.parametrize("name", TORCHRL_MAPPINGS)
+def test_scale_mappings_equal_tensordict(name):
+    from tensordict.nn import mappings
+
+    x = torch.linspace(-20, 20, 2001, dtype=torch.float32).reshape(1, -1)
+    ours = ScaleMapping.from_name(name)(x)
+    theirs = mappings(name)(x)
+    torch.testing.assert_close(ours, theirs, rtol=0, atol=0)  # the same float32 math
+    scripted = torch.jit.script(ScaleMapping.from_name(name))(x)
+    torch.testing.assert_close(scripted, theirs, rtol=0, atol=0)
+    np.testing.assert_allclose(ours.double().numpy(), _numpy_mapping(name, x.double().numpy()), rtol=2e-6,
+                               atol=2e-6)
+
+
+def test_scale_mapping_names_outside_tensordict():
+    x = torch.linspace(-3, 3, 7)
+    torch.testing.assert_close(ScaleMapping.from_name("abs")(x), x.abs())
+    torch.testing.assert_close(ScaleMapping.from_name("identity")(x), x)
+
+
+def test_policy_batch_keeps_checkpoints_with_different_heads_apart(tmp_path):
+    """Same weight shapes, different scale mapping / floor: PolicyBatch must not stack them into one group."""
+    from snd_monitor.core.policy_batch import PolicyBatch
+
+    torch.manual_seed(9)
+    net = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.Tanh(), torch.nn.Linear(8, 4))
+    torch.save(net.state_dict(), tmp_path / "w.pt")
+    policies = [load_policy(tmp_path / "w.pt", arch={"type": "mlp", "scale_mapping": m, "scale_lb": lb})
+                for m, lb in (("biased_softplus_1.0", 1e-4), ("exp", 1e-4), ("biased_softplus_2.0_0.1", 1e-4),
+                              ("exp", 0.5))]
+    obs = np.random.default_rng(3).normal(size=(32, 4)).astype(np.float32)
+    mean, std = PolicyBatch(policies)(obs)
+    for j, policy in enumerate(policies):
+        ref_mean, ref_std = policy(obs)
+        np.testing.assert_allclose(mean[j], ref_mean, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(std[j], ref_std, rtol=1e-6, atol=1e-7)

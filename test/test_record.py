@@ -1,5 +1,8 @@
-"""record over real DDS: topics by regex (sqlite3) and --all (mcap), every published message stored and decoded
-equal, QoS recorded, clean stop on SIGINT; bad arguments."""
+"""record over real DDS.
+
+Topics by regex (sqlite3) and --all (mcap), every published message stored and decoded equal, QoS recorded, clean stop
+on SIGINT; bad arguments.
+"""
 
 from __future__ import annotations
 

@@ -1,5 +1,7 @@
-"""End to end over real DDS: a live team (policy_node x3 + monitor, separate processes from the install tree, fed
-by an observation publisher peer) recorded with `record`, then analysed with `analyze`.
+"""End to end over real DDS.
+
+A live team (policy_node x3 + monitor, separate processes from the install tree, fed by an observation publisher peer)
+recorded with `record`, then analysed with `analyze`.
 
 Checks: the analyser's SND per recorded /snd window equals the live value to 1e-9 (same first_step..last_step,
 same agents); central mode (--policies) on an observations-only copy equals the PolicyEvaluation path to 1e-6;
@@ -102,11 +104,10 @@ def test_analyzer_reproduces_live_snd_to_1e9(live_run):
     live = summary["bags"][0]["live_comparison"]
     rows = _rows(out / "live_vs_recomputed.csv")
     assert len(rows) == live["messages"] >= 3
-    reproduced = [r for r in rows if r["live_samples"] == r["recomputed_samples"]]
-    assert len(reproduced) >= 0.8 * len(rows), rows
-    # exactly known sample sets (every sample of the range complete); count-matched guesses are not evidence
-    exact = [r for r in reproduced if r["sample_set"] == "all"]
-    assert len(exact) == live["compared"] >= 3, rows
+    # every live report is recomputed from the bag: same sample set (count), same values to 1e-9
+    exact = [r for r in rows if r["live_samples"] == r["recomputed_samples"] and r["sample_set"] == "all"]
+    assert len(exact) == len(rows) == live["compared"] >= 3, rows
+    assert live["sample_count_mismatches"] == 0 and live["not_recomputable"] == 0, live
     for r in exact:
         assert abs(float(r["live_snd"]) - float(r["recomputed_snd"])) <= 1e-9, r
         assert abs(float(r["live_hse"]) - float(r["recomputed_hse"])) <= 1e-9, r

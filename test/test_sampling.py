@@ -273,8 +273,10 @@ def _state(asm):
 
 
 def _recording(rng, n, steps, jitter, fault):
-    """Entries (policy, observed, step, mean, std) in a random arrival order, steps late by up to ``jitter``;
-    ``fault`` puts one irregularity in (None = clean)."""
+    """Entries (policy, observed, step, mean, std) in a random arrival order, steps late by up to ``jitter``.
+
+    ``fault`` puts one irregularity in (None = clean).
+    """
     team = [f"r{i}" for i in range(n)]
     entries = [(p, o, s) for s in range(steps) for p in team for o in team]
     lateness = rng.integers(0, jitter + 1, size=len(entries))
@@ -364,8 +366,13 @@ def test_add_clean_declines_a_used_assembler():
 
 @pytest.mark.parametrize("seed", range(6))
 def test_add_many_equals_add_on_random_streams_with_resets_duplicates_and_stale_rows(seed):
-    """Random messages (one policy, several rows) with out-of-order and late steps, duplicates, resets, NaN,
-    negative std, unknown observed ids and odd step types: add_many == add row by row (samples, reasons, state)."""
+    """Random messages: add_many == add row by row.
+
+    Messages of one policy, several rows, with out-of-order and late steps, duplicates, resets, NaN,
+    negative std, unknown observed ids and odd step types: add_many == add row by row (samples, reasons, state),
+    except that a message with a reset returns no sample of the old episode (the single path gets the same rule
+    applied per message here).
+    """
     rng = np.random.default_rng(100 + seed)
     team = [f"r{i}" for i in range(int(rng.integers(1, 5)))]
     resets = []
@@ -389,11 +396,16 @@ def test_add_many_equals_add_on_random_streams_with_resets_duplicates_and_stale_
         if rng.random() < 0.03:
             std[int(rng.integers(rows)), 1] = -1.0
         got_one, rej_one = [], []
+        episode = one.episode
         for o, s, mu, sd in zip(observed, steps, mean, std, strict=True):
             try:
                 got_one += one.add(policy, o, s, mu, sd)
             except Rejected as err:
                 rej_one.append(err.reason)
+        if one.episode != episode:  # a reset inside the message: its old-episode samples are discarded
+            kept = [x for x in got_one if x.episode == one.episode]
+            one.discarded_by_reset += len(got_one) - len(kept)
+            got_one = kept
         got_many, rej_many = many.add_many(policy, observed, steps, mean, std)
         assert [r.reason for r in rej_many] == rej_one
         assert [(x.key, x.episode, x.agent_ids) for x in got_many] == [(x.key, x.episode, x.agent_ids)

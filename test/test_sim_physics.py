@@ -82,8 +82,10 @@ def test_rowing_equal_pushes_give_no_rotation():
 
 @pytest.mark.parametrize("n", [2, 4, 8])
 def test_rowing_opposite_pushes_turn_as_closed_form(n):
-    """Left rowers -1, right +1 -> tau = +0.2 N m (counter-clockwise, paper sec:control);
-    omega_{t+1} = 0.75 omega_t + dt tau / I (scenarios.md §7.1), I = 0.5 * 100 * 0.05^2 = 0.125."""
+    """Left rowers -1, right +1 -> tau = +0.2 N m (counter-clockwise, paper sec:control).
+
+    Omega_{t+1} = 0.75 omega_t + dt tau / I (scenarios.md §7.1), I = 0.5 * 100 * 0.05^2 = 0.125.
+    """
     env, sc = _rowing(n)
     sc.goal_heading = sc.boat.angle + 3.0  # far away so no re-sampling interferes
     acts = {f"agent_{i}": np.array([-1.0 if i < n // 2 else 1.0]) for i in range(n)}
@@ -135,8 +137,10 @@ def test_rowing_goal_resampled_when_reached_and_observed():
     ],  # 45 deg behind: 1 + sin(-135 deg)
 )
 def test_wind_shielding_factor_felt_in_physics(p0, expected_f):
-    """scenarios.md §5.1: agent_0 feels W f, f = min(1 + sin phi, 1); agent_1 feels W. Measured as the
-    velocity change of agents at rest with zero desired velocity (PID force 0, friction 0 at v = 0)."""
+    """scenarios.md §5.1: agent_0 feels W f, f = min(1 + sin phi, 1); agent_1 feels W.
+
+    Measured as the velocity change of agents at rest with zero desired velocity (PID force 0, friction 0 at v = 0).
+    """
     wind = 2.0
     env = make_env("wind_flocking", wind=wind)
     env.reset(seed=0)
@@ -209,8 +213,11 @@ def test_linkage_length_held_through_passage(name):
 
 
 def test_payload_on_agent_1_side_for_both_orders():
-    """scenarios.md §4.1: payload at +0.75 L/2 = 0.1875 m from the rod centre towards agent_1 (0.0625 m
-    from it, 0.4375 m from agent_0), whichever spawn order."""
+    """scenarios.md §4.1: the payload sits at +0.75 L/2 from the rod centre, towards agent_1.
+
+    Payload at +0.75 L/2 = 0.1875 m from the rod centre towards agent_1 (0.0625 m from it, 0.4375 m from agent_0),
+    whichever spawn order.
+    """
     env = make_env("joint_passage")
     sc = env.scenario
     pols = reference_policies("joint_passage", "heterogeneous")
@@ -241,8 +248,11 @@ def test_heavy_end_lags_under_equal_pushes():
 
 
 def test_size_gap_geometry():
-    """§3.3: big gap = 2 slots (0.2952 m, fits the 0.2 m agent), small gap = 1 slot (0.1476 m, fits only the
-    small agent), centres 3.5 slots = 0.5166 m apart ~ L = 0.52 m."""
+    """§3.3: big gap = 2 slots, small gap = 1 slot, centres 3.5 slots apart.
+
+    Big gap 0.2952 m (fits the 0.2 m agent), small gap 0.1476 m (fits only the small agent), centres 0.5166 m
+    apart ~ L = 0.52 m.
+    """
     env = make_env("joint_passage_size")
     for seed in range(20):
         env.reset(seed=seed)

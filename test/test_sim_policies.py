@@ -1,5 +1,8 @@
-"""Reference policies: success-rate floors, TorchScript round trip, and the behavioural-distance facts the
-paper's tables rely on (pure, no ROS)."""
+"""Reference policies: success rates, TorchScript round trip, behavioural-distance facts (pure, no ROS).
+
+Success-rate floors, TorchScript round trip, and the behavioural-distance facts the paper's tables rely on (pure, no
+ROS).
+"""
 
 from __future__ import annotations
 
@@ -88,8 +91,10 @@ def test_torchscript_export_roundtrip(tmp_path, name, variant):
 
 
 def _w2_delta_matrix(means: list[np.ndarray]) -> np.ndarray:
-    """Pairwise W2 of delta policies via scipy's 1-D Wasserstein on point masses (independent of our code),
-    averaged over observations."""
+    """Pairwise W2 [n, n] of delta policies, averaged over observations.
+
+    Computed with scipy's 1-D Wasserstein on point masses (independent of our code).
+    """
     n = len(means)
     d = np.zeros((n, n))
     for i, j in itertools.combinations(range(n), 2):
@@ -103,8 +108,11 @@ def _w2_delta_matrix(means: list[np.ndarray]) -> np.ndarray:
 
 
 def test_rowing_delta_policies_reach_snd_four_thirds():
-    """paper sec:control: with std -> 0, saturated left/right rowers form 2 clusters at W2 distance 2:
-    SND = x n (n_c - 1) / (n_c (n - 1)) = 2 * 4 * 1 / (2 * 3) = 4/3."""
+    """Paper sec:control: the optimal rowing team has SND 4/3.
+
+    With std -> 0, saturated left/right rowers form 2 clusters at W2 distance 2: SND = x n (n_c - 1) / (n_c (n - 1))
+    = 2 * 4 * 1 / (2 * 3) = 4/3.
+    """
     pols = reference_policies("rowing", "heterogeneous", std=0.0)
     env = make_env("rowing")
     obs = []

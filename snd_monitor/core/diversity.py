@@ -1,4 +1,4 @@
-"""Pure metric core of System Neural Diversity (SND): behavioural distances, SND, HSE, contributions.
+r"""Pure metric core of System Neural Diversity (SND): behavioural distances, SND, HSE, contributions.
 
 numpy (and scipy-free) only; imports nothing from ROS. torch CPU tensors without grad are accepted wherever an
 array is (they go through ``np.asarray``). All computations are in float64.
@@ -10,13 +10,13 @@ Conventions (paper = shared/reference/snd_paper.tex, note = snd_reference.md):
 * ``gaussian_distance`` compares two such Gaussians. The default ``"wasserstein"`` is the closed-form
   2-Wasserstein *distance* (not its square) between diagonal Gaussians over the whole action vector,
   ``W2 = sqrt(|mu_a - mu_b|^2 + |sigma_a - sigma_b|^2)`` (paper Sec. "Distance for Stochastic Policies",
-  Eq. \\label{eq:d_integral_w}; this is DiCo's multivariate form, note §2.2).
+  Eq. \label{eq:d_integral_w}; this is DiCo's multivariate form, note §2.2).
 * ``behavioral_distance_matrix`` averages it over a set of observations on which every policy was evaluated
   (the paper's B x N rollout observations, i.e. every policy on every agent's observation, note §1.4):
   d(i, j) = mean over observations of W2(pi_i(o), pi_j(o))  (paper Eq. for d(i,j) under
   "Observation Sampling for Distance Evaluation").
-* ``snd`` is the mean over unique pairs (paper Eq. (SND), \\label{subsec:SND}); ``hse`` is Balch's Hierarchic
-  Social Entropy (paper Eq. \\label{eq:hse}); ``agent_contributions`` / ``agent_mean_distance`` follow the
+* ``snd`` is the mean over unique pairs (paper Eq. (SND), \label{subsec:SND}); ``hse`` is Balch's Hierarchic
+  Social Entropy (paper Eq. \label{eq:hse}); ``agent_contributions`` / ``agent_mean_distance`` follow the
   paper's "Behavioral Distance Matrix" paragraph and the reference code's log (note §1.6).
 
 How this differs from the reference code (HetGPPO ``utils.py``, note §1.5-§1.6), deliberately:
@@ -33,7 +33,7 @@ How this differs from the reference code (HetGPPO ``utils.py``, note §1.5-§1.6
    true asymmetric one.
 
 Divergences (``"kl"``, ``"symmetric_kl"``, ``"bhattacharyya"``) are *not* metrics in the sense of paper
-Definition 1 (\\label{def:metric_properties}): they violate the triangle inequality (and KL symmetry).
+Definition 1 (\label{def:metric_properties}): they violate the triangle inequality (and KL symmetry).
 ``"hellinger"`` and ``"wasserstein"`` are metrics; ``"mean_l2"`` is a pseudo-metric on Gaussians (ignores
 std).
 
@@ -173,52 +173,48 @@ def _kernel(mean_a, std_a, mean_b, std_b, metric: str, std_floor: float, axis: i
     raise ValueError(f"unknown metric {metric!r}")  # pragma: no cover - guarded by _check_metric
 
 
-def _sample_pair_distances(mean, std, iu0, iu1, metric: str, std_floor: float) -> np.ndarray:
-    """f(pi_iu0[k], pi_iu1[k]) for one observation: mean, std [m, A] -> [P] (no validation)."""
-    return _batch_pair_distances(mean[None], std[None], iu0, iu1, metric, std_floor)[0]
-
-
-def _batch_pair_distances(mean, std, iu0, iu1, metric: str, std_floor: float) -> np.ndarray:
+def _pair_distances(mean, std, iu0, iu1, metric: str, std_floor: float) -> np.ndarray:
     """f(pi_iu0[p](o_k), pi_iu1[p](o_k)) for k observations: mean, std [k, m, A] -> [k, P] (no validation).
 
-    One numpy pass for all k samples; ``DiversityWindow.add`` uses it with k = 1, so a sample's distances are
-    the same bits whether it arrives through ``add`` or ``add_many``.
+    ``DiversityWindow.add`` is the k = 1 case. W2 and mean_l2 go one action component at a time over
+    contiguous [k, m] planes (gathers of whole rows, about 3x faster than gathering [k, P, A] at n = 64).
     """
-    if metric == "wasserstein":
-        both = np.concatenate((mean, std), axis=2)
-        diff = both.take(iu0, axis=1) - both.take(iu1, axis=1)
-        return np.sqrt(np.einsum("kpa,kpa->kp", diff, diff))
-    if metric == "mean_l2":
-        diff = mean.take(iu0, axis=1) - mean.take(iu1, axis=1)
-        return np.sqrt(np.einsum("kpa,kpa->kp", diff, diff))
+    if metric in ("wasserstein", "mean_l2"):
+        parts = (mean, std) if metric == "wasserstein" else (mean,)
+        total: np.ndarray | None = None
+        for arr in parts:
+            for plane in np.moveaxis(arr, 2, 0):  # [k, m] per action component
+                plane = np.ascontiguousarray(plane)
+                diff = plane.take(iu0, axis=1)
+                diff -= plane.take(iu1, axis=1)
+                diff *= diff
+                if total is None:
+                    total = diff
+                else:
+                    total += diff
+        assert total is not None  # parts and the action axis are non-empty
+        return np.sqrt(total, out=total)
     return _kernel(mean.take(iu0, axis=1), std.take(iu0, axis=1), mean.take(iu1, axis=1),
                    std.take(iu1, axis=1), metric, std_floor)
 
 
-def _exact_column_sums(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Column sums of ``values`` [k, P] as (sum [P], error [P]) with sum + error = the exact sum to ~eps^2.
+def _column_sums(values: np.ndarray) -> np.ndarray:
+    """Column sums of ``values`` [k, P] -> [P], with pairwise summation of the rows.
 
-    Pairwise reduction with Knuth's TwoSum on every addition (vectorised over rows, log2(k) levels): each
-    level's rounding errors are exact and are added up separately, so the only rounding left is in that sum of
-    error terms, about eps * (sum of |errors|) <= eps^2 * log2(k) * (sum of |values|). This is what one TwoSum
-    per value (``DiversityWindow.add``) guarantees too, so a batch keeps the window's stability bound.
+    Rows are added pairwise down to <= 64, then in order, so the relative error is below eps * (64 + log2 k)
+    for values >= 0.
     """
-    err = np.zeros(values.shape[1])
     x = values
-    while x.shape[0] > 1:
+    while x.shape[0] > 64:
         half = x.shape[0] // 2
-        a = x[0:2 * half:2]
-        b = x[1:2 * half:2]
-        t = a + b
-        bp = t - a
-        err += ((a - (t - bp)) + (b - bp)).sum(axis=0)
+        t = x[0:2 * half:2] + x[1:2 * half:2]
         x = np.concatenate((t, x[2 * half:])) if x.shape[0] % 2 else t
-    return x[0].copy(), err
+    return x.sum(axis=0) if x.shape[0] > 1 else x[0].copy()
 
 
 def gaussian_distance(mean_a, std_a, mean_b, std_b, metric: str = "wasserstein", *,
                       std_floor: float = DIVERGENCE_STD_FLOOR) -> np.ndarray:
-    """Distance between diagonal Gaussians N(mean_a, diag(std_a^2)) and N(mean_b, diag(std_b^2)).
+    r"""Distance between diagonal Gaussians N(mean_a, diag(std_a^2)) and N(mean_b, diag(std_b^2)).
 
     Shapes: the four arrays broadcast together over their leading axes; the last axis is the action dimension
     A (>= 1) and must have the same length in all four. Returns an array of the broadcast leading shape (a 0-d
@@ -226,8 +222,8 @@ def gaussian_distance(mean_a, std_a, mean_b, std_b, metric: str = "wasserstein",
 
     metric:
       * "wasserstein" (default): closed-form W2 distance (not squared) between diagonal Gaussians,
-        sqrt(|mu_a-mu_b|^2 + |sigma_a-sigma_b|^2) (paper Eq. \\label{eq:d_integral_w}). A metric (paper
-        Definition 1, \\label{def:metric_properties}). Zero std is valid, no floor.
+        sqrt(|mu_a-mu_b|^2 + |sigma_a-sigma_b|^2) (paper Eq. \label{eq:d_integral_w}). A metric (paper
+        Definition 1, \label{def:metric_properties}). Zero std is valid, no floor.
       * "hellinger": sqrt(1 - BC), BC the Bhattacharyya coefficient; a metric, in [0, 1].
       * "bhattacharyya": -ln BC; a divergence (no triangle inequality).
       * "kl": one-sided KL(a || b); a divergence, not symmetric.
@@ -262,7 +258,8 @@ def gaussian_distance(mean_a, std_a, mean_b, std_b, metric: str = "wasserstein",
     for arr, name in zip(arrays, names, strict=True):
         _check_values(arr, name, name.startswith("std"), _describe_plain)
     with np.errstate(over="ignore"):
-        return _kernel(*arrays, metric=metric, std_floor=std_floor)
+        ma, sa, mb, sb = arrays
+        return _kernel(ma, sa, mb, sb, metric=metric, std_floor=std_floor)
 
 
 def bures_wasserstein(mean_a, cov_a, mean_b, cov_b) -> np.ndarray:
@@ -475,9 +472,11 @@ def snd(distance_matrix) -> float:
 
 
 def agent_mean_distance(distance_matrix) -> np.ndarray:
-    """Per-agent mean distance to the others, row sum / (n - 1) [n] (what the reference code logs as
-    ``<metric>/agent_<i>``, note §1.6). Missing (NaN) pairs are left out of the mean; an agent with no data
-    gets NaN. n = 1 gives [0.0]."""
+    """Per-agent mean distance to the others, row sum / (n - 1) [n], in distance units.
+
+    What the reference code logs as ``<metric>/agent_<i>`` (note §1.6). Missing (NaN) pairs are left out of
+    the mean; an agent with no data gets NaN. n = 1 gives [0.0].
+    """
     dist = _check_distance_matrix(distance_matrix, require_symmetric=False)
     n = dist.shape[0]
     if n < 2:
@@ -579,7 +578,7 @@ def _reference_clusters(dist: np.ndarray, level: float) -> list[frozenset]:
 
 
 def hse(distance_matrix, clustering: str = "single") -> float:
-    """Hierarchic Social Entropy, HSE = integral_0^inf E(h) dh (paper Eq. \\label{eq:hse}, Balch 2000).
+    r"""Hierarchic Social Entropy, HSE = integral_0^inf E(h) dh (paper Eq. \label{eq:hse}, Balch 2000).
 
     E(h) is the Shannon entropy in bits, -sum_c p_c log2 p_c, of the clustering of the agents at level h; it
     is a step function of h, so the integral is computed exactly as sum_k (h_k - h_{k-1}) E(h_{k-1}) over the
@@ -641,16 +640,37 @@ class _Layout:
         self.slots = slots
         self.iu0 = iu0
         self.iu1 = iu1
-        self.flat = None
+        self.flat: np.ndarray | None = None
         self.cap = -1
 
     def flat_for(self, cap: int) -> np.ndarray:
-        if self.cap != cap:
+        """Flat indices [P] of this sample's pairs (lower slot * cap + higher slot) into cap x cap sums."""
+        flat = self.flat
+        if flat is None or self.cap != cap:
             a = self.slots[self.iu0]
             b = self.slots[self.iu1]
-            self.flat = np.minimum(a, b) * cap + np.maximum(a, b)
+            flat = self.flat = np.minimum(a, b) * cap + np.maximum(a, b)
             self.cap = cap
-        return self.flat
+        return flat
+
+
+class _Group:
+    """Samples added in one call with the same agents and step: what their eviction subtracts.
+
+    ``total`` [P] is the sum of their pair distances as it was added to the running sums (subtracting the same
+    bits later cancels it to within the TwoSum error terms). ``mean``/``std`` [k, m, A] are kept only when a
+    ``max_samples`` rule can evict part of a group (the remaining rows' total is then recomputed from them).
+    """
+
+    __slots__ = ("layout", "total", "rows", "live", "mean", "std")
+
+    def __init__(self, layout: _Layout, total: np.ndarray, rows: int, mean, std):
+        self.layout = layout
+        self.total = total
+        self.rows = rows  # samples of the group still in the window
+        self.live: np.ndarray | None = None  # bool [k] once part of the group has left, else None
+        self.mean = mean
+        self.std = std
 
 
 class _FreshKeyType:
@@ -666,19 +686,23 @@ class DiversityWindow:
     """Incremental behavioural distance matrix over a sliding window of observations, for live use.
 
     Each sample is one observation on which a set of agents' policies were evaluated (``add``). The window
-    keeps every sample's pair-distance vector and, per agent pair, a running sum and count, so ``matrix()``,
+    keeps, per agent pair, a running sum and count, and per *group* (the samples one call added with the same
+    agents and step) the group's summed pair distances [P], which is what the group's eviction subtracts; so an
+    add costs O(k P) for k samples of P pairs, an age eviction O(P) per step, memory is O(P) per step
+    (totals of 1.6 MB at n = 64, window 100, where every sample's P distances took 100 MB), and ``matrix()``,
     ``snd()``, ``hse()`` and ``contributions()`` are O(n^2) reads. d(i, j) = mean of f(pi_i(o), pi_j(o)) over
     the window samples that contain both i and j (paper Eq. for d(i,j)); a pair with no common sample is NaN
     in ``matrix()`` and left out of ``snd()`` (mean over the pairs that have data; NaN if none); ``hse()`` is
     NaN while any pair is missing (see the module docstring).
 
-    Stability: running sums use compensated summation (Knuth TwoSum per update, errors accumulated in a
-    separate compensation term, Kahan-Babuska-Neumaier style), evictions subtract the stored value the same
-    way, and a pair whose count returns to 0 is reset to exactly 0. Each TwoSum error term is exact, so the
-    read value sum + compensation differs from the exact window sum by about eps * |sum| + eps^2 * (sum of
-    |updates|), i.e. no drift even after large values have come and gone (tested: 1e5 random adds/evictions
-    with magnitudes over 6 decades, and a burst of 1e8-sized distances followed by 1e-4-sized ones, both
-    <= 1e-9 relative to a fresh recompute; the benchmark runs 1e6 adds).
+    Stability: a group's total is a column sum (:func:`_column_sums`, relative error < eps (64 + log2 k),
+    distances are >= 0); running sums use compensated summation (Knuth TwoSum per update, errors accumulated in
+    a separate compensation term, Kahan-Babuska-Neumaier style), evictions subtract the group's stored total
+    the same way, and a pair whose count returns to 0 is reset to exactly 0. Each TwoSum error term is exact,
+    so the read value sum + compensation differs from the exact sum of the live groups' totals by about
+    eps * |sum| + eps^2 * (sum of |updates|), i.e. no drift even after large values have come and gone (tested:
+    1e5 random adds/evictions with magnitudes over 6 decades, and a burst of 1e8-sized distances followed by
+    1e-4-sized ones, both <= 1e-9 relative to a fresh recompute; the benchmark runs 1e6 adds).
 
     Eviction (after each add): samples with ``step <= newest_step - max_age_steps`` leave (the window holds
     the last ``max_age_steps`` step values), then the oldest (smallest step, then earliest added) beyond
@@ -726,7 +750,8 @@ class DiversityWindow:
         self._layouts: dict[tuple, _Layout] = {}
         self._triu: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._read_cache = None
-        self._last_layout = None  # (agent id tuple, layout) of the previous add, valid while no agent leaves
+        # (agent id tuple, layout) of the previous add, valid while no agent leaves
+        self._last_layout: tuple[tuple[str, ...], _Layout] | None = None
 
     def __len__(self) -> int:
         return len(self._heap)
@@ -826,28 +851,14 @@ class DiversityWindow:
         Raises ValueError (naming the agent id for bad values) and leaves the window unchanged on bad input.
         """
         step, mu, sd, ids = self._validate(observation_key, mean, std, agent_ids, step)
-        m = len(ids)
-        iu0, iu1 = self._triu_for(m)
+        iu0, iu1 = self._triu_for(len(ids))
         with np.errstate(over="ignore", invalid="ignore"):
-            dists = _sample_pair_distances(mu, sd, iu0, iu1, self.metric, self.std_floor)
+            dists = _pair_distances(mu[None], sd[None], iu0, iu1, self.metric, self.std_floor)
         if not np.isfinite(dists).all():
-            k = int(np.argmax(~np.isfinite(dists)))
+            k = int(np.argmax(~np.isfinite(dists[0])))
             raise ValueError(f"{self.metric} distance between agents {ids[iu0[k]]!r} and {ids[iu1[k]]!r} "
                              "is not finite (values too large for this metric)")
-        # --- from here on nothing can fail: mutate
-        if self._action_dim is None:
-            self._action_dim = mu.shape[1]
-        layout = self._layout_for(ids, iu0, iu1)
-        if m > 1:
-            self._accumulate(layout.flat_for(self._cap), dists, +1)
-        self._slot_ref[layout.slots] += 1
-        heapq.heappush(self._heap, (step, self._seq, observation_key, layout, dists))
-        self._seq += 1
-        self._keys.add(observation_key)
-        self.n_added += 1
-        if self._last_step is None or len(self._heap) == 1 or step > self._last_step:
-            self._last_step = step
-        self._evict()
+        self._insert([observation_key], [step], mu[None], sd[None], ids, iu0, iu1, dists)
 
     def _layout_for(self, ids: list[str], iu0: np.ndarray, iu1: np.ndarray) -> _Layout:
         """The layout of a sample over ``ids`` (agents not yet in the window join, in this order)."""
@@ -881,9 +892,9 @@ class DiversityWindow:
         ``agent_ids`` order (as in :meth:`add`). steps: k ints (default: each key's last element). All k
         samples are validated first (vectorised) and a ValueError, naming the sample and the agent, leaves the
         window unchanged. Then the k x P pair distances are computed in one numpy pass and folded into the
-        running sums per pair with an exact batch sum (:func:`_exact_column_sums` + TwoSum), evictions are
-        subtracted the same way per layout, so the sums keep the compensated-summation bound of :meth:`add`
-        (equal to repeated ``add`` within a few eps of the window sum; tested to 1e-12). The window's final
+        running sums once per step (a column sum per pair, then TwoSum), and an eviction subtracts the same
+        per-step totals, so the sums keep the compensated-summation bound of :meth:`add` (equal to repeated
+        ``add`` within eps (64 + log2 k) of the window sum; tested to 1e-12). The window's final
         content, ``n_added``, ``n_evicted``, agents and steps are exactly those of repeated ``add``: age
         eviction against the newest step and the count rule commute with adding (both drop a smallest-(step,
         arrival) prefix), so evicting once after the batch drops the same samples. One difference: a key
@@ -936,59 +947,72 @@ class DiversityWindow:
 
         _check_values(mu, "mean", False, describe)
         _check_values(sd, "std", True, describe)
-        m = len(ids)
-        iu0, iu1 = self._triu_for(m)
+        iu0, iu1 = self._triu_for(len(ids))
         with np.errstate(over="ignore", invalid="ignore"):
-            dists = _batch_pair_distances(mu, sd, iu0, iu1, self.metric, self.std_floor)
+            dists = _pair_distances(mu, sd, iu0, iu1, self.metric, self.std_floor)
         if not np.isfinite(dists).all():
             i, p = (int(v) for v in np.argwhere(~np.isfinite(dists))[0])
             raise ValueError(f"{self.metric} distance between agents {ids[iu0[p]]!r} and {ids[iu1[p]]!r} in "
                              f"sample {i} (key {keys[i]!r}) is not finite (values too large for this metric)")
-        # --- from here on nothing can fail: mutate
+        self._insert(keys, step_list, mu, sd, ids, iu0, iu1, dists)
+
+    def _insert(self, keys: list, step_list: list[int], mu: np.ndarray, sd: np.ndarray, ids: list[str],
+                iu0: np.ndarray, iu1: np.ndarray, dists: np.ndarray) -> None:
+        """Add validated samples (the one path of :meth:`add` and :meth:`add_many`), then evict.
+
+        keys, step_list: k each; mu, sd: [k, m, A]; dists: [k, P] their pair distances (finite).
+        """
+        k = len(keys)
         if self._action_dim is None:
             self._action_dim = mu.shape[2]
         layout = self._layout_for(ids, iu0, iu1)
-        if m > 1:
-            self._accumulate_batch(layout.flat_for(self._cap), dists, +1)
-        self._slot_ref[layout.slots] += k
+        flat = layout.flat_for(self._cap) if iu0.size else None
+        keep_rows = self.max_samples is not None  # only a count rule can evict part of a group
+        first = step_list[0]
+        segments: list[tuple[int, np.ndarray | None]]
+        if k == 1 or step_list.count(first) == k:
+            segments = [(first, None)]
+        else:
+            order = np.argsort(np.asarray(step_list, dtype=np.int64), kind="stable")
+            sorted_steps = [step_list[i] for i in order.tolist()]
+            cuts = [0] + [j for j in range(1, k) if sorted_steps[j] != sorted_steps[j - 1]] + [k]
+            segments = [(sorted_steps[a], order[a:b]) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
         heap = self._heap
         seq = self._seq
-        if not heap:  # as add: the first sample into an empty window sets last_step, then the maximum
-            self._last_step = step_list[0]
-        for i in range(k):
-            heapq.heappush(heap, (step_list[i], seq + i, keys[i], layout, dists[i]))
+        if not heap:  # the first sample into an empty window sets last_step, then the maximum
+            self._last_step = first
+        for step, idx in segments:
+            part = dists if idx is None else dists[idx]
+            total = _column_sums(part)
+            rows = part.shape[0]
+            group = _Group(layout, total, rows, (mu if idx is None else mu[idx]).copy() if keep_rows else None,
+                           (sd if idx is None else sd[idx]).copy() if keep_rows else None)
+            if flat is not None:
+                self._accumulate(flat, total, rows)
+            members = range(k) if idx is None else idx.tolist()
+            for row, i in enumerate(members):
+                heapq.heappush(heap, (step, seq + i, keys[i], group, row))
+        self._slot_ref[layout.slots] += k
         self._seq = seq + k
         self._keys.update(keys)
         self.n_added += k
         newest = max(step_list)
+        assert self._last_step is not None  # set above when the heap was empty, else by an earlier insert
         if newest > self._last_step:
             self._last_step = newest
-        self._evict_batch()
+        self._evict()
 
-    def _accumulate_batch(self, flat: np.ndarray, values: np.ndarray, sign: int) -> None:
-        """sum[flat] += sign * (column sums of values [g, P]), exact batch sum + TwoSum into sum/comp."""
-        total, err = _exact_column_sums(values)
-        x = total if sign > 0 else -total
-        s = self._sum.take(flat)
-        t = s + x
-        bp = t - s
-        self._sum[flat] = t
-        self._comp[flat] += ((s - (t - bp)) + (x - bp)) + (err if sign > 0 else -err)
-        if sign > 0:
-            self._count[flat] += values.shape[0]
-        else:
-            cnt = self._count[flat] - values.shape[0]
-            self._count[flat] = cnt
-            empty = flat[cnt == 0]
-            if empty.size:
-                self._sum[empty] = 0.0
-                self._comp[empty] = 0.0
+    def _evict(self) -> None:
+        """Evict the samples the age and count rules (class docstring) drop.
 
-    def _evict_batch(self) -> None:
-        """The evictions of :meth:`_evict`, with the leaving samples subtracted per layout in one batch."""
+        The leaving samples, a smallest-(step, arrival) prefix of the heap, are subtracted group by group with
+        each group's stored total; a group that keeps some rows (``max_samples``) adds the remaining rows'
+        recomputed total back.
+        """
         heap = self._heap
         gone = []
         if self.max_age_steps is not None:
+            assert self._last_step is not None  # _insert set it before calling
             threshold = self._last_step - self.max_age_steps
             while heap and heap[0][0] <= threshold:
                 gone.append(heapq.heappop(heap))
@@ -997,26 +1021,32 @@ class DiversityWindow:
                 gone.append(heapq.heappop(heap))
         if not gone:
             return
-        if len(gone) == 1:
-            _step, _seq, key, layout, dists = gone[0]
-            if dists.size:
-                self._accumulate(layout.flat_for(self._cap), dists, -1)
-            self._slot_ref[layout.slots] -= 1
+        groups: dict[int, tuple[_Group, list[int]]] = {}
+        for _step, _seq, key, group, row in gone:
             self._keys.discard(key)
-            self.n_evicted += 1
-            return
-        groups: dict[int, tuple[_Layout, list]] = {}
-        for _step, _seq, key, layout, dists in gone:
-            self._keys.discard(key)
-            group = groups.get(id(layout))
-            if group is None:
-                groups[id(layout)] = (layout, [dists])
+            entry = groups.get(id(group))
+            if entry is None:
+                groups[id(group)] = (group, [row])
             else:
-                group[1].append(dists)
-        for layout, rows in groups.values():
-            if rows[0].size:
-                self._accumulate_batch(layout.flat_for(self._cap), np.stack(rows), -1)
+                entry[1].append(row)
+        for group, rows in groups.values():
+            layout = group.layout
             self._slot_ref[layout.slots] -= len(rows)
+            flat = layout.flat_for(self._cap) if layout.iu0.size else None
+            if flat is not None:
+                self._accumulate(flat, -group.total, -group.rows)
+            group.rows -= len(rows)
+            if group.rows:  # part of the group stays: its remaining rows go back in as the group's new total
+                if group.live is None:
+                    group.live = np.ones(group.mean.shape[0], dtype=bool)
+                group.live[rows] = False
+                keep = np.flatnonzero(group.live)
+                with np.errstate(over="ignore", invalid="ignore"):
+                    part = _pair_distances(group.mean[keep], group.std[keep], layout.iu0, layout.iu1,
+                                           self.metric, self.std_floor)
+                group.total = _column_sums(part)
+                if flat is not None:
+                    self._accumulate(flat, group.total, group.rows)
         self.n_evicted += len(gone)
 
     def _new_slot(self) -> int:
@@ -1046,42 +1076,24 @@ class DiversityWindow:
         self._cap = new_cap
         self._read_cache = None
 
-    def _accumulate(self, flat: np.ndarray, values: np.ndarray, sign: int) -> None:
-        """sum[flat] += sign * values with an exact TwoSum error term added to comp[flat]."""
-        x = values if sign > 0 else -values
+    def _accumulate(self, flat: np.ndarray, values: np.ndarray, count: int) -> None:
+        """Compensated ``sum[flat] += values`` [P]: the exact TwoSum error term goes to ``comp[flat]``.
+
+        Also ``count[flat] += count`` (count < 0 removes samples: a pair whose count reaches 0 is reset to
+        exactly 0 in sum and comp).
+        """
         s = self._sum.take(flat)
-        t = s + x
+        t = s + values
         bp = t - s
-        err = (s - (t - bp)) + (x - bp)
         self._sum[flat] = t
-        self._comp[flat] += err
-        if sign > 0:
-            self._count[flat] += 1
-        else:
-            cnt = self._count[flat] - 1
-            self._count[flat] = cnt
+        self._comp[flat] += (s - (t - bp)) + (values - bp)
+        cnt = self._count[flat] + count
+        self._count[flat] = cnt
+        if count < 0:
             empty = flat[cnt == 0]
             if empty.size:
                 self._sum[empty] = 0.0
                 self._comp[empty] = 0.0
-
-    def _pop_oldest(self) -> None:
-        _step, _seq, key, layout, dists = heapq.heappop(self._heap)
-        if dists.size:
-            self._accumulate(layout.flat_for(self._cap), dists, -1)
-        self._slot_ref[layout.slots] -= 1
-        self._keys.discard(key)
-        self.n_evicted += 1
-
-    def _evict(self) -> None:
-        heap = self._heap
-        if self.max_age_steps is not None:
-            threshold = self._last_step - self.max_age_steps
-            while heap and heap[0][0] <= threshold:
-                self._pop_oldest()
-        if self.max_samples is not None:
-            while len(heap) > self.max_samples:
-                self._pop_oldest()
 
     def remove_agent(self, agent_id: str) -> None:
         """Remove an agent: its pairs leave ``matrix()``; samples stay (for the other pairs) until evicted."""
@@ -1117,8 +1129,10 @@ class DiversityWindow:
         return dist
 
     def pair_counts(self) -> np.ndarray:
-        """Number of window samples per pair [n, n] over ``agent_ids`` (diagonal: samples containing the agent
-        are not counted; it is 0)."""
+        """Number of window samples per pair [n, n] int64 over ``agent_ids``.
+
+        The diagonal is 0 (samples containing the agent are not counted for it).
+        """
         n = len(self._ids)
         if n == 0:
             return np.zeros((0, 0), dtype=np.int64)

@@ -1,10 +1,11 @@
-"""Policy contract and loading: a policy maps observations to a diagonal Gaussian over the action vector.
+"""Policy contract and safe loading: a policy maps observations to a diagonal Gaussian over the action vector.
 
 Contract (what SND needs, paper Sec. "Distance for Stochastic Policies"): ``mean, std = policy(obs)`` with
 ``obs`` float [B, obs_dim] and ``mean``, ``std`` float64 numpy [B, A] (action units, std >= 0, one batched
 forward pass under ``torch.no_grad``).
 
-Two file formats are accepted; neither executes Python code from the file:
+Two file formats are accepted. Loading never runs Python code from the file, and a TorchScript file (which *is*
+code) runs only after it has been checked to hold nothing but pure tensor math (see :func:`load_policy`):
 
 (a) TorchScript (``torch.jit.save`` of a scripted/traced module) whose ``forward(obs[B, obs_dim])``
     returns the tuple ``(mean[B, A], std[B, A])``. Optional integer attributes ``obs_dim`` / ``action_dim``
@@ -20,36 +21,115 @@ Two file formats are accepted; neither executes Python code from the file:
         hidden: [64, 64]         # optional, checked against the weights
         activation: tanh         # tanh|relu|elu|leaky_relu|gelu|silu|sigmoid|softplus|identity
         prefix: ""               # key prefix of the Linear layers ("<prefix><i>.weight" / ".bias")
-        state_dict_key: null     # take checkpoint[state_dict_key] first (e.g. "state_dict")
+        state_dict_key: null     # take checkpoint[key] first (a string, or a list of keys for nested dicts)
         agent_index: null        # stacked per-agent weights [n_agents, out, in]: take this agent's slice
         std: output              # output: last layer gives 2A = [loc, scale param]; parameter: a tensor
-        std_key: log_std         # with std: parameter, the checkpoint key of the A-vector
-        scale_mapping: biased_softplus_1.0   # std = f(param): exp|softplus|biased_softplus_<b>|relu|abs|none
-        scale_lb: 1.0e-4         # floor applied after the mapping (TorchRL NormalParamExtractor default)
+        std_key: log_std         # with std: parameter, the checkpoint key of the scale parameter
+        scale_mapping: biased_softplus_1.0   # TorchRL's names (see SCALE_MAPPINGS); default: biased_softplus_1.0
+                                 # with std: output (NormalParamExtractor), exp with std: parameter
+                                 # (AddStateIndependentNormalScale)
+        scale_lb: 1.0e-4         # floor applied after the mapping (TorchRL's default)
 
     Linear layers are the ``<prefix><index>.weight`` / ``.bias`` pairs in increasing index order (the layout
     of ``torch.nn.Sequential`` and TorchRL's ``MLP``); the activation follows every layer but the last.
-"""
 
-from __future__ import annotations
+Errors are :class:`PolicyError` (a ValueError) subclasses whose ``reason`` names the rejection counted by the
+nodes: ``obs_dim_mismatch``, ``invalid_policy_output``, ``unsafe_policy``, ``invalid_architecture``,
+``policy_file``.
+"""
 
 import json
 import math
+import pickle
+import pickletools
 import re
 import warnings
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
+import torch
+import yaml
 
-__all__ = ["Policy", "load_policy", "bad_rows", "ACTIVATIONS", "SCALE_MAPPINGS"]
+__all__ = ["Policy", "load_policy", "bad_rows", "ACTIVATIONS", "SCALE_MAPPINGS", "ALLOWED_OPS",
+           "MAX_POLICY_BYTES", "PolicyError", "PolicyFileError", "UnsafePolicyError", "ArchitectureError",
+           "ObsDimMismatchError", "InvalidPolicyOutputError", "ScaleMapping", "GaussianMLP",
+           "parse_scale_mapping", "build_mlp_policy", "verify_torchscript_module"]
 
 ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu", "gelu", "silu", "sigmoid", "softplus", "identity")
-SCALE_MAPPINGS = ("exp", "softplus", "biased_softplus_<bias>", "relu", "abs", "none")
+#: tensordict 0.15 ``tensordict.nn.mappings`` names (``biased_softplus`` alone = bias 1.0, min_val 0.01), plus
+#: our ``abs`` and ``identity`` (= ``none``), which TorchRL does not have.
+SCALE_MAPPINGS = ("biased_softplus_<bias>", "biased_softplus_<bias>_<min_val>", "biased_softplus", "softplus",
+                  "exp", "relu", "expln", "none", "abs", "identity")
+MAX_POLICY_BYTES = 512 * 2**20  # largest policy file / total declared archive content accepted, bytes
+MAX_ARCH_BYTES = 2**20  # largest architecture file, bytes
+MAX_ARCHIVE_ENTRIES = 10_000
+_MAX_MESSAGE = 300  # characters of file-controlled text quoted in an error message
+
 _ARCH_KEYS = {"type", "obs_dim", "action_dim", "hidden", "activation", "prefix", "state_dict_key",
               "agent_index", "std", "std_key", "scale_mapping", "scale_lb"}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# errors
+# ----------------------------------------------------------------------------------------------------------
+
+
+class PolicyError(ValueError):
+    """Base of every policy error; ``reason`` is the rejection name the nodes count, ``detail`` a short tag."""
+
+    reason = "policy_error"
+
+    def __init__(self, message: str, detail: str | None = None):
+        super().__init__(message)
+        self.detail = detail
+
+
+class PolicyFileError(PolicyError):
+    """The file is missing, too large, or neither accepted format."""
+
+    reason = "policy_file"
+
+
+class UnsafePolicyError(PolicyFileError):
+    """The file could touch something outside tensor math (a refused operator, pickle global, hook, ...)."""
+
+    reason = "unsafe_policy"
+
+
+class ArchitectureError(PolicyError):
+    """The architecture file is malformed or does not match the weights."""
+
+    reason = "invalid_architecture"
+
+
+class ObsDimMismatchError(PolicyError):
+    """The observations do not have the length the policy takes."""
+
+    reason = "obs_dim_mismatch"
+
+
+class InvalidPolicyOutputError(PolicyError):
+    """The forward pass raised or did not return a valid [B, A] Gaussian; ``detail`` says how."""
+
+    reason = "invalid_policy_output"
+
+
+def _short(text: Any, limit: int = _MAX_MESSAGE) -> str:
+    text = str(text).strip().replace("\n", " | ")
+    return text if len(text) <= limit else text[:limit] + f"... ({len(text)} chars)"
+
+
+def _last_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return _short(text.splitlines()[-1] if text else repr(err))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the loaded policy
+# ----------------------------------------------------------------------------------------------------------
 
 
 class Policy:
@@ -61,9 +141,6 @@ class Policy:
 
     def __init__(self, module: Any, name: str, obs_dim: int | None = None, action_dim: int | None = None,
                  source: str = "torchscript"):
-        import torch
-
-        self._torch = torch
         self.module = module
         self.name = name
         self.source = source
@@ -76,66 +153,80 @@ class Policy:
         return f"Policy({self.name!r}, {self.source}, obs_dim={self.obs_dim}, action_dim={self.action_dim})"
 
     def forward(self, obs: np.ndarray, check: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """One forward pass on [B, obs_dim] -> float64 (mean, std) [B, A]; bad shapes/values: ValueError.
+        """One forward pass on obs [B, obs_dim] -> float64 (mean, std) [B, A].
 
-        ``check=False`` skips the per-row value checks (finite, std >= 0) so a caller can drop bad rows itself
-        (see :func:`bad_rows`); shapes are always checked.
+        Raises:
+            ObsDimMismatchError: obs is not [B, obs_dim].
+            InvalidPolicyOutputError: the forward raised, or returned no (mean, std) pair of shape [B, A]
+                (``detail``: ``forward_raised``, ``not_a_pair``, ``batch_size``, ``shape``, ``action_dim``),
+                or, with ``check``, a non-finite value (``non_finite``) or a negative std (``negative_std``).
+                ``check=False`` skips the value checks so a caller can drop bad rows itself (:func:`bad_rows`).
         """
-        torch = self._torch
         arr = np.asarray(obs)
         if arr.ndim != 2:
-            raise ValueError(f"policy {self.name}: observations must be [batch, obs_dim], got {arr.shape}")
+            raise ObsDimMismatchError(f"policy {self.name}: observations must be [batch, obs_dim], got "
+                                      f"{arr.shape}")
         if self.obs_dim is not None and arr.shape[1] != self.obs_dim:
-            raise ValueError(f"policy {self.name} expects obs_dim {self.obs_dim}, observations have "
-                             f"{arr.shape[1]}")
+            raise ObsDimMismatchError(f"policy {self.name} expects obs_dim {self.obs_dim}, observations have "
+                                      f"{arr.shape[1]}")
         x = torch.from_numpy(np.ascontiguousarray(arr)).to(self.dtype)
         with torch.no_grad():
             try:
                 out = self.module(x)
-            except Exception as err:  # TorchScript raises torch.jit.Error / RuntimeError on bad shapes
-                raise ValueError(f"policy {self.name}: forward on observations of shape {tuple(arr.shape)} "
-                                 f"failed: {str(err).strip().splitlines()[-1] if str(err).strip() else err!r}"
-                                 ) from err
-        if not (isinstance(out, (tuple, list)) and len(out) == 2):
-            raise ValueError(f"policy {self.name}: forward must return (mean, std), got {type(out).__name__}")
-        mean, std = (np.asarray(t.detach().to(torch.float64).cpu().numpy()) if hasattr(t, "detach")
+            except (torch.jit.Error, RuntimeError, ValueError, TypeError, IndexError) as err:
+                raise InvalidPolicyOutputError(f"policy {self.name}: forward on observations of shape "
+                                               f"{tuple(arr.shape)} raised: {_last_line(err)}",
+                                               "forward_raised") from err
+        if not (isinstance(out, (tuple, list)) and len(out) == 2
+                and all(isinstance(t, (torch.Tensor, np.ndarray)) for t in out)):
+            raise InvalidPolicyOutputError(f"policy {self.name}: forward must return the pair (mean, std) of "
+                                           f"tensors, got {type(out).__name__}", "not_a_pair")
+        mean, std = (t.detach().to(torch.float64).cpu().numpy() if isinstance(t, torch.Tensor)
                      else np.asarray(t, dtype=np.float64) for t in out)
         batch = arr.shape[0]
-        if mean.ndim != 2 or mean.shape[0] != batch or std.shape != mean.shape:
-            raise ValueError(f"policy {self.name}: forward returned mean {mean.shape} and std {std.shape}; "
-                             f"expected both [{batch}, action_dim]")
+        if mean.ndim == 2 and std.shape == mean.shape and mean.shape[0] != batch:
+            raise InvalidPolicyOutputError(f"policy {self.name}: forward returned {mean.shape[0]} rows for "
+                                           f"{batch} observations", "batch_size")
+        if mean.ndim != 2 or std.shape != mean.shape:
+            raise InvalidPolicyOutputError(f"policy {self.name}: forward returned mean {mean.shape} and std "
+                                           f"{std.shape}; expected both [{batch}, action_dim]", "shape")
         if self.action_dim is not None and mean.shape[1] != self.action_dim:
-            raise ValueError(f"policy {self.name} declares action_dim {self.action_dim} but returned "
-                             f"{mean.shape[1]} action dimensions")
+            raise InvalidPolicyOutputError(f"policy {self.name} declares action_dim {self.action_dim} but "
+                                           f"returned {mean.shape[1]} action dimensions", "action_dim")
         if not check:
             return mean, std
         if not (np.isfinite(mean).all() and np.isfinite(std).all()):
             rows = sorted({int(r) for r in np.argwhere(~(np.isfinite(mean) & np.isfinite(std)))[:, 0]})
-            raise ValueError(f"policy {self.name}: non-finite mean/std for batch rows {rows[:10]}")
+            raise InvalidPolicyOutputError(f"policy {self.name}: non-finite mean/std for batch rows {rows[:10]}",
+                                           "non_finite")
         if (std < 0).any():
             rows = sorted({int(r) for r in np.argwhere(std < 0)[:, 0]})
-            raise ValueError(f"policy {self.name}: negative std for batch rows {rows[:10]}")
+            raise InvalidPolicyOutputError(f"policy {self.name}: negative std for batch rows {rows[:10]}",
+                                           "negative_std")
         return mean, std
 
     __call__ = forward
 
     def check_obs_dim(self, obs_dim: int) -> None:
-        """Raise a clear ValueError if this policy cannot take observations of ``obs_dim`` values.
+        """Raise ObsDimMismatchError if this policy cannot take observations of ``obs_dim`` values.
 
-        With a declared obs_dim this is a comparison; otherwise a probe forward on zeros [1, obs_dim] is run,
-        and on success obs_dim (and action_dim) are recorded.
+        With a declared obs_dim this is a comparison; otherwise a probe forward on zeros [1, obs_dim] is run
+        (shapes only: its values are not checked), and on success obs_dim and action_dim are recorded. A probe
+        that runs but returns a malformed output raises InvalidPolicyOutputError.
         """
         obs_dim = int(obs_dim)
         if self.obs_dim is not None:
             if self.obs_dim != obs_dim:
-                raise ValueError(f"policy {self.name} expects obs_dim {self.obs_dim}, observations have "
-                                 f"{obs_dim}")
+                raise ObsDimMismatchError(f"policy {self.name} expects obs_dim {self.obs_dim}, observations "
+                                          f"have {obs_dim}")
             return
         try:
-            mean, _ = self.forward(np.zeros((1, obs_dim), dtype=np.float32))
-        except ValueError as err:
-            raise ValueError(f"policy {self.name} does not accept observations with obs_dim {obs_dim} "
-                             f"(probe forward on zeros failed: {err})") from err
+            mean, _ = self.forward(np.zeros((1, obs_dim), dtype=np.float32), check=False)
+        except InvalidPolicyOutputError as err:
+            if err.detail != "forward_raised":
+                raise
+            raise ObsDimMismatchError(f"policy {self.name} does not accept observations with obs_dim {obs_dim} "
+                                      f"(probe forward on zeros failed: {err})") from err
         self.obs_dim = obs_dim
         self.action_dim = int(mean.shape[1])
 
@@ -146,21 +237,305 @@ def bad_rows(mean: np.ndarray, std: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------------------
+# scale mappings (tensordict 0.15.7 tensordict/nn/utils.py: mappings, inv_softplus, biased_softplus, expln)
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _inv_softplus(value: float) -> float:
+    """Tensordict's ``inv_softplus``: log(clamp_min(expm1(v), 1e-6)), in torch's default dtype, as a float."""
+    return float(torch.tensor(value).expm1().clamp_min(1e-6).log().item())
+
+
+def parse_scale_mapping(name: str) -> tuple[str, float, float]:
+    """TorchRL scale-mapping name -> (kind, shift, min_val) for :class:`ScaleMapping`.
+
+    ``biased_softplus_<b>[_<m>]`` (tensordict ``biased_softplus(b, min_val=m)``, m = 0.01 by default):
+    softplus(x + inv_softplus(b - m)) + m, so f(0) = b and f > m. ``biased_softplus`` alone is b = 1.0.
+    """
+    if not isinstance(name, str):
+        raise ArchitectureError(f"scale_mapping must be a string, got {type(name).__name__}")
+    if name in ("softplus", "exp", "relu", "expln", "none", "abs"):
+        return name, 0.0, 0.0
+    if name == "identity":
+        return "none", 0.0, 0.0
+    if name.startswith("biased_softplus"):
+        parts = name.split("_")
+        if name == "biased_softplus":
+            parts = ["biased", "softplus", "1.0"]
+        if len(parts) not in (3, 4) or parts[:2] != ["biased", "softplus"]:
+            raise ArchitectureError(f"scale_mapping {name!r}: expected biased_softplus_<bias> or "
+                                    "biased_softplus_<bias>_<min_val>")
+        try:
+            bias = float(parts[2])
+            min_val = float(parts[3]) if len(parts) == 4 else 0.01
+        except ValueError as err:
+            raise ArchitectureError(f"scale_mapping {name!r}: bias and min_val must be numbers") from err
+        if not (math.isfinite(bias) and math.isfinite(min_val)):
+            raise ArchitectureError(f"scale_mapping {name!r}: bias and min_val must be finite")
+        return "biased_softplus", _inv_softplus(bias - min_val), min_val
+    raise ArchitectureError(f"unknown scale_mapping {_short(name, 60)!r}; expected one of "
+                            f"{', '.join(SCALE_MAPPINGS)}")
+
+
+class ScaleMapping(torch.nn.Module):
+    """std = f(raw), elementwise, the same math as tensordict 0.15.7's ``mappings(name)`` (TorchScript-able).
+
+    Kinds: ``biased_softplus`` softplus(x + shift) + min_val; ``softplus``; ``exp``; ``relu``; ``expln``
+    (exp(x) for x <= 0, log1p(x) + 1 above); ``abs``; ``none`` (identity).
+    """
+
+    kind: str
+    shift: float
+    min_val: float
+
+    def __init__(self, kind: str, shift: float = 0.0, min_val: float = 0.0):
+        super().__init__()
+        self.kind, self.shift, self.min_val = kind, float(shift), float(min_val)
+
+    @classmethod
+    def from_name(cls, name: str) -> "ScaleMapping":
+        """The mapping named ``name`` (see :func:`parse_scale_mapping`)."""
+        return cls(*parse_scale_mapping(name))
+
+    def extra_repr(self) -> str:  # every non-tensor setting (PolicyBatch groups modules by their repr)
+        """Every non-tensor setting (PolicyBatch groups modules by their repr)."""
+        return f"kind={self.kind!r}, shift={self.shift!r}, min_val={self.min_val!r}"
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Raw scale outputs ``x`` (any shape) -> positive scales of the same shape."""
+        if self.kind == "biased_softplus":
+            return torch.nn.functional.softplus(x + self.shift) + self.min_val
+        if self.kind == "softplus":
+            return torch.nn.functional.softplus(x)
+        if self.kind == "exp":
+            return torch.exp(x)
+        if self.kind == "relu":
+            return torch.relu(x)
+        if self.kind == "expln":  # tensordict starts from empty_like; every element is written either way
+            out = torch.zeros_like(x)
+            idx_neg = x <= 0
+            out[idx_neg] = x[idx_neg].exp()
+            out[~idx_neg] = x[~idx_neg].log1p() + 1
+            return out
+        if self.kind == "abs":
+            return torch.abs(x)
+        return x
+
+
+class GaussianMLP(torch.nn.Module):
+    """MLP body + TorchRL-style normal head: (loc, std) [B, A] from obs [B, obs_dim] (TorchScript-able).
+
+    ``std_raw`` None: the body gives 2A values split like NormalParamExtractor (``chunk(2, -1)``: loc, raw);
+    else the body gives loc and the scale is ``std_raw`` [A] expanded (AddStateIndependentNormalScale).
+    std = clamp_min(mapping(raw), scale_lb).
+    """
+
+    obs_dim: int
+    action_dim: int
+    scale_lb: float
+    state_independent: bool
+
+    def __init__(self, body: torch.nn.Module, obs_dim: int, action_dim: int, mapping: ScaleMapping,
+                 scale_lb: float, std_raw: torch.Tensor | None = None):
+        super().__init__()
+        self.body = body
+        self.mapping = mapping
+        self.obs_dim, self.action_dim, self.scale_lb = int(obs_dim), int(action_dim), float(scale_lb)
+        self.state_independent = std_raw is not None
+        self.std_raw: torch.Tensor
+        self.register_buffer("std_raw", torch.zeros(0) if std_raw is None else std_raw.detach().clone())
+
+    def extra_repr(self) -> str:  # every non-tensor setting (PolicyBatch groups modules by their repr)
+        """Every non-tensor setting (PolicyBatch groups modules by their repr)."""
+        return (f"obs_dim={self.obs_dim}, action_dim={self.action_dim}, scale_lb={self.scale_lb!r}, "
+                f"state_independent={self.state_independent}")
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Observations [B, obs_dim] -> (mean, std), each [B, action_dim]; std >= scale_lb."""
+        y = self.body(obs)
+        if self.state_independent:
+            loc = y
+            raw = self.std_raw.expand_as(y)
+        else:
+            parts = y.chunk(2, -1)
+            loc = parts[0]
+            raw = parts[1]
+        return loc, self.mapping(raw).clamp_min(self.scale_lb)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# what a TorchScript policy may run: pure tensor math
+# ----------------------------------------------------------------------------------------------------------
+
+_MATH = """
+add sub rsub mul div true_divide floor_divide floordiv remainder fmod neg pow sqrt rsqrt exp exp2 expm1 log log1p
+log2 log10 abs sign sgn reciprocal floor ceil round trunc frac clamp clamp_min clamp_max clip maximum minimum max
+min fmax fmin where sin cos tan asin acos atan atan2 sinh cosh tanh asinh acosh atanh sigmoid logit erf erfc
+erfinv hypot lerp addcmul addcdiv square relu relu6 leaky_relu elu selu celu gelu silu mish softplus softsign
+hardtanh hardsigmoid hardswish hardshrink softshrink tanhshrink threshold glu prelu log_softmax softmax logsumexp
+sum mean prod std var norm linalg_vector_norm linalg_norm frobenius_norm cumsum cumprod argmax argmin amax amin
+all any sort argsort topk isnan isinf isfinite nan_to_num dot mm bmm matmul linear addmm addmv mv einsum outer
+baddbmm layer_norm group_norm batch_norm dropout feature_dropout alpha_dropout embedding conv1d conv2d lstm gru
+rnn_tanh rnn_relu lstm_cell gru_cell rnn_tanh_cell rnn_relu_cell
+eq ne lt le gt ge __and__ __or__ __xor__ __not__ __iand__ __ior__ __ixor__ __lshift__ __rshift__ logical_and
+logical_or logical_not logical_xor bitwise_and bitwise_or bitwise_xor bitwise_not __is__ __isnot__ __contains__
+size dim numel view reshape flatten unflatten squeeze unsqueeze transpose t permute expand expand_as repeat tile
+contiguous chunk split split_with_sizes unbind cat concat stack hstack vstack narrow select slice index
+index_select gather masked_fill masked_select index_put index_fill scatter scatter_add flip roll movedim diag
+diagonal tril triu view_as reshape_as type_as to detach clone broadcast_to broadcast_tensors item copy fill zero
+zeros ones full zeros_like ones_like full_like new_zeros new_ones new_full rand randn
+rand_like randn_like randint normal arange linspace eye tensor scalar_tensor as_tensor numpy_T mT mH matrix_H
+adjoint real imag conj
+len __getitem__ __setitem__ append extend list __range_length __derive_index format str Int Float Bool
+ScalarImplicit IntImplicit FloatImplicit Complex _unwrap_optional __interpolate dict keys values items
+"""
+_PRIM = """
+Constant ListConstruct ListUnpack TupleConstruct TupleUnpack TupleIndex TupleSlice DictConstruct DictIndex If
+Loop GetAttr RaiseException Uninitialized unchecked_cast unchecked_unwrap_optional isinstance dtype device
+shape NumToTensor min max abs layout requires_grad is_cuda ConstantChunk ListIndex AutogradZero data
+device_type Guard BailOut TypeCheck
+"""
+#: Operators a TorchScript policy may use: tensor and scalar math, shapes and views, initialised tensor creation,
+#: control flow and structure. Everything else (files, printing, warnings, attribute writes, forks, RPC, custom
+#: and non-aten namespaces, private ``aten::_*`` ops, uninitialised ``empty*`` memory, storage ``set_``) is
+#: refused before the file's code runs.
+ALLOWED_OPS = frozenset(
+    [f"aten::{n}" for n in _MATH.split()]
+    + [f"aten::{n}_" for n in _MATH.split() if n[0] != "_"]  # the in-place forms (x.add_(y), out[i] = v)
+    + [f"prim::{n}" for n in _PRIM.split()])
+
+_PICKLE_GLOBALS = frozenset({
+    "collections OrderedDict", "builtins set", "torch._utils _rebuild_tensor_v2",
+    "torch.jit._pickle build_intlist", "torch.jit._pickle build_doublelist", "torch.jit._pickle build_boollist",
+    "torch.jit._pickle build_tensorlist", "torch.jit._pickle build_tensor_from_id",
+    "torch.jit._pickle restore_type_tag",
+    *(f"torch {t}Storage" for t in ("Float", "Double", "Half", "BFloat16", "Long", "Int", "Short", "Char",
+                                    "Byte", "Bool", "ComplexFloat", "ComplexDouble"))})
+# opcodes whose argument names a Python object to import or call through a route we cannot check statically
+_PICKLE_REFUSED_OPCODES = frozenset({"STACK_GLOBAL", "INST", "OBJ", "EXT1", "EXT2", "EXT4", "NEWOBJ_EX"})
+
+
+def _check_pickle(data: bytes, what: str) -> None:
+    """Refuse a TorchScript archive pickle that imports anything but TorchScript types and tensor rebuilding."""
+    try:
+        ops = list(pickletools.genops(data))
+    except (ValueError, EOFError, UnicodeDecodeError) as err:
+        raise UnsafePolicyError(f"{what} is not a well-formed pickle: {_short(err)}") from err
+    for op, arg, _pos in ops:
+        if op.name in _PICKLE_REFUSED_OPCODES:
+            raise UnsafePolicyError(f"{what} uses the pickle opcode {op.name}, which TorchScript never writes")
+        if op.name == "GLOBAL":
+            ref = str(arg)
+            torchscript_type = ref.startswith("__torch__.") and not ref.startswith("__torch__.torch.classes")
+            if not (torchscript_type or ref in _PICKLE_GLOBALS):
+                raise UnsafePolicyError(f"{what} refers to the Python global {_short(ref, 80)!r}; a policy "
+                                        "archive may refer only to TorchScript types and tensor storages")
+
+
+def _check_torchscript_archive(archive: zipfile.ZipFile, name: str) -> None:
+    """Checks done before ``torch.jit.load`` compiles or unpickles anything.
+
+    ``torch.jit.load`` runs one kind of code from the file: a ``__setstate__`` method, called while unpickling.
+    So no source file may mention ``__setstate__``, and the pickles may import nothing but TorchScript types
+    and tensor storages (no TorchBind classes, no Python globals).
+    """
+    for info in archive.infolist():
+        entry = info.filename
+        pickled = entry.endswith("pkl")  # data.pkl, constants.pkl, code/....py.debug_pkl, bytecode.pkl
+        source = "/code/" in entry or entry.endswith(".py")
+        if not (pickled or source):  # tensor storages (data/<n>) and metadata: never executed
+            continue
+        data = archive.read(info)
+        if pickled:
+            _check_pickle(data, f"policy {name}: archive entry {entry!r}")
+        if source:
+            if b"__setstate__" in data:
+                raise UnsafePolicyError(f"policy {name}: {entry!r} defines or calls __setstate__, which "
+                                        "torch.jit.load would run while loading; refused")
+
+
+def _graph_kinds(block: Any) -> Iterator[Any]:
+    for node in block.nodes():
+        yield node
+        for sub in node.blocks():
+            yield from _graph_kinds(sub)
+
+
+def _where(node: Any) -> str:
+    """'file:line: code' of a graph node, from the source range TorchScript recorded (file-controlled text)."""
+    try:
+        lines = node.sourceRange().splitlines()
+    except (RuntimeError, ValueError):  # corrupt debug info: the operator name alone still says enough
+        return ""
+    head = re.match(r'\s*File "([^"]*)", line (\d+)', lines[0]) if lines else None
+    marks = [i for i, line in enumerate(lines) if "<--- HERE" in line]
+    code = lines[marks[0] - 1].strip() if marks and marks[0] > 0 else ""
+    loc = f"{Path(head.group(1)).name}:{head.group(2)}: " if head else ""
+    return _short(loc + code, 120) if loc or code else ""
+
+
+def verify_torchscript_module(module: Any, name: str) -> None:
+    """Refuse a loaded ScriptModule whose forward could do anything but tensor math (UnsafePolicyError).
+
+    Checks ``forward``'s inlined graph (every called function and submodule method inlined; a call left
+    un-inlined, such as an interface call, is refused) node by node against :data:`ALLOWED_OPS`, and refuses
+    forward hooks and pre-hooks on any submodule (they run around forward and are not part of its graph).
+    """
+    if not hasattr(module, "_c") or "forward" not in module._c._method_names():
+        raise UnsafePolicyError(f"policy {name}: the TorchScript module has no forward method")
+    for sub_name, sub in module.named_modules():
+        if sub._c._get_forward_hooks() or sub._c._get_forward_pre_hooks():
+            raise UnsafePolicyError(f"policy {name}: submodule {sub_name or '<root>'!r} has forward hooks; "
+                                    "a policy file may not have hooks")
+    refused: dict[str, str] = {}
+    for node in _graph_kinds(module.forward.inlined_graph):
+        kind = node.kind()
+        if kind not in ALLOWED_OPS and kind not in refused:
+            refused[kind] = _where(node)
+    if refused:
+        listed = "; ".join(f"{k} ({v})" if v else k for k, v in list(refused.items())[:5])
+        raise UnsafePolicyError(f"policy {name}: forward uses operators outside pure tensor math: {listed}. "
+                                "A TorchScript policy may use only snd_monitor.core.policy.ALLOWED_OPS")
+
+
+# ----------------------------------------------------------------------------------------------------------
 # loading
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _first_line(err: BaseException) -> str:
-    text = str(err).strip()
-    return text.splitlines()[0] if text else repr(err)
-
-
-def _is_torchscript(path: Path) -> bool:
-    """TorchScript archives are zips with a ``<root>/code/`` directory; torch.save checkpoints have none."""
+def _open_archive(path: Path, max_bytes: int) -> zipfile.ZipFile | None:
+    """The policy file as a zip, size-checked by its declared sizes before any entry is read; None: not a zip."""
+    size = path.stat().st_size
+    if size > max_bytes:
+        raise PolicyFileError(f"policy {path.name} is {size} bytes; the limit is {max_bytes} (max_bytes)")
     if not zipfile.is_zipfile(path):
-        return False
-    with zipfile.ZipFile(path) as archive:
-        return any(re.match(r"^[^/]+/code/", name) for name in archive.namelist())
+        return None
+    try:
+        archive = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError, ValueError) as err:
+        raise PolicyFileError(f"policy {path.name}: unreadable zip archive: {_short(err)}") from err
+    infos = archive.infolist()
+    declared = sum(i.file_size for i in infos)
+    problem = None
+    if len(infos) > MAX_ARCHIVE_ENTRIES:
+        problem = f"has {len(infos)} entries (limit {MAX_ARCHIVE_ENTRIES})"
+    elif declared > max_bytes:
+        big = max(infos, key=lambda i: i.file_size)
+        problem = (f"declares {declared} bytes of content (entry {_short(big.filename, 80)!r}: {big.file_size}); "
+                   f"the limit is {max_bytes} (max_bytes)")
+    elif any(i.flag_bits & 0x1 for i in infos):
+        problem = "has encrypted entries"
+    elif any(i.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED) for i in infos):
+        problem = "uses a compression method torch does not write"
+    if problem:
+        archive.close()
+        raise PolicyFileError(f"policy {path.name} {problem}; refused before reading it")
+    return archive
+
+
+def _is_torchscript(archive: zipfile.ZipFile) -> bool:
+    """TorchScript archives have a ``<root>/code/`` directory; torch.save checkpoints have none."""
+    return any(re.match(r"^[^/]+/code/", name) for name in archive.namelist())
 
 
 def _default_arch(path: Path) -> Path | None:
@@ -177,108 +552,124 @@ def _read_arch(arch: str | Path | Mapping) -> dict:
         return dict(arch)
     arch_path = Path(arch)
     if not arch_path.is_file():
-        raise ValueError(f"architecture file {arch_path} not found")
-    text = arch_path.read_text()
+        raise ArchitectureError(f"architecture file {arch_path} not found")
+    if arch_path.stat().st_size > MAX_ARCH_BYTES:
+        raise ArchitectureError(f"architecture file {arch_path} is larger than {MAX_ARCH_BYTES} bytes")
     try:
-        if arch_path.suffix == ".json":
-            spec = json.loads(text)
-        else:
-            import yaml
-
-            spec = yaml.safe_load(text)
-    except Exception as err:
-        raise ValueError(f"architecture file {arch_path} does not parse: {err}") from err
+        text = arch_path.read_text()
+        spec = json.loads(text) if arch_path.suffix == ".json" else yaml.safe_load(text)
+    except (yaml.YAMLError, json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ArchitectureError(f"architecture file {arch_path} does not parse: {_short(err)}") from err
     if not isinstance(spec, dict):
-        raise ValueError(f"architecture file {arch_path} must hold a mapping, got {type(spec).__name__}")
+        raise ArchitectureError(f"architecture file {arch_path} must hold a mapping, got {type(spec).__name__}")
     return spec
 
 
-def _activation(name: str):
-    import torch
+def _is_int(value: Any) -> TypeGuard[int]:
+    """Whether ``value`` is a Python or numpy integer (not a bool)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
+
+def _validate_arch(spec: dict, name: str) -> dict:
+    """Type- and range-check every architecture key (ArchitectureError naming the key); returns the spec."""
+    where = f"architecture for {name}"
+    unknown = set(spec) - _ARCH_KEYS
+    if unknown:
+        raise ArchitectureError(f"{where}: unknown keys {sorted(map(str, unknown))[:10]}; known: "
+                                f"{sorted(_ARCH_KEYS)}")
+
+    def bad(key: str, expected: str) -> ArchitectureError:
+        return ArchitectureError(f"{where}: {key} must be {expected}, got {_short(repr(spec[key]), 80)}")
+
+    if spec.get("type") != "mlp":
+        raise ArchitectureError(f"{where}: type must be 'mlp', got {_short(repr(spec.get('type')), 80)}")
+    for key in ("obs_dim", "action_dim"):
+        if spec.get(key) is not None and not (_is_int(spec[key]) and spec[key] >= 1):
+            raise bad(key, "an integer >= 1")
+    if spec.get("hidden") is not None and not (isinstance(spec["hidden"], list)
+                                               and all(_is_int(h) and h >= 1 for h in spec["hidden"])):
+        raise bad("hidden", "a list of integers >= 1 (e.g. [64, 64])")
+    if spec.get("agent_index") is not None and not (_is_int(spec["agent_index"]) and spec["agent_index"] >= 0):
+        raise bad("agent_index", "an integer >= 0 or null")
+    for key in ("activation", "prefix", "std", "std_key"):
+        if spec.get(key) is not None and not isinstance(spec[key], str):
+            raise bad(key, "a string")
+    if spec.get("activation", "tanh") not in ACTIVATIONS:
+        raise ArchitectureError(f"{where}: unknown activation {_short(spec['activation'], 60)!r}; expected one "
+                                f"of {', '.join(ACTIVATIONS)}")
+    if spec.get("std", "output") not in ("output", "parameter"):
+        raise bad("std", "'output' or 'parameter'")
+    sd_key = spec.get("state_dict_key")
+    if sd_key is not None and not (isinstance(sd_key, str) or (isinstance(sd_key, list)
+                                                               and all(isinstance(k, str) for k in sd_key))):
+        raise bad("state_dict_key", "a string, a list of strings or null")
+    if spec.get("scale_mapping") is not None:
+        parse_scale_mapping(spec["scale_mapping"])
+    lb = spec.get("scale_lb", 1e-4)
+    if isinstance(lb, bool) or not isinstance(lb, (int, float)) or not (math.isfinite(lb) and lb >= 0):
+        raise ArchitectureError(f"{where}: scale_lb must be a finite number >= 0, got {_short(repr(lb), 80)}")
+    return spec
+
+
+def _activation(name: str) -> torch.nn.Module:
     table = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU, "elu": torch.nn.ELU,
              "leaky_relu": torch.nn.LeakyReLU, "gelu": torch.nn.GELU, "silu": torch.nn.SiLU,
              "sigmoid": torch.nn.Sigmoid, "softplus": torch.nn.Softplus, "identity": torch.nn.Identity}
-    if name not in table:
-        raise ValueError(f"unknown activation {name!r}; expected one of {', '.join(ACTIVATIONS)}")
     return table[name]()
 
 
-def _scale_fn(name: str):
-    """std = f(raw) for the scale mappings of TorchRL/BenchMARL (``biased_softplus_<b>``: softplus(x + c) with
-    softplus(c) = b, so f(0) = b)."""
-    import torch
+def build_mlp_policy(state: Mapping[str, Any], spec: Mapping, name: str) -> GaussianMLP:
+    """A :class:`GaussianMLP` from a checkpoint dict and an architecture mapping (keys in the module docstring).
 
-    if name in ("exp",):
-        return torch.exp
-    if name == "softplus":
-        return torch.nn.functional.softplus
-    if name == "relu":
-        return torch.relu
-    if name == "abs":
-        return torch.abs
-    if name in ("none", "identity"):
-        return lambda x: x
-    m = re.fullmatch(r"biased_softplus_([0-9.eE+-]+)", name)
-    if m:
-        bias = float(m.group(1))
-        if not bias > 0:
-            raise ValueError(f"scale_mapping {name!r}: the bias must be > 0")
-        shift = math.log(math.expm1(bias))  # inverse softplus
-        return lambda x: torch.nn.functional.softplus(x + shift)
-    raise ValueError(f"unknown scale_mapping {name!r}; expected one of {', '.join(SCALE_MAPPINGS)}")
-
-
-def _build_mlp(state: Mapping[str, Any], spec: dict, name: str):
-    import torch
-
-    unknown = set(spec) - _ARCH_KEYS
-    if unknown:
-        raise ValueError(f"architecture for {name}: unknown keys {sorted(unknown)}; "
-                         f"known: {sorted(_ARCH_KEYS)}")
-    if spec.get("type") != "mlp":
-        raise ValueError(f"architecture for {name}: type must be 'mlp', got {spec.get('type')!r}")
-    key = spec.get("state_dict_key")
-    if key is not None:
-        if key not in state:
-            raise ValueError(f"checkpoint {name} has no key {key!r} (state_dict_key); "
-                             f"keys: {sorted(state)[:10]}")
+    Raises ArchitectureError when the spec is malformed or does not match the weights.
+    """
+    spec = _validate_arch(dict(spec), name)
+    keys = spec.get("state_dict_key")
+    for key in [keys] if isinstance(keys, str) else (keys or []):
+        if not isinstance(state, Mapping) or key not in state:
+            raise ArchitectureError(f"checkpoint {name} has no key {key!r} (state_dict_key); keys: "
+                                    f"{sorted(map(str, state))[:10] if isinstance(state, Mapping) else []}")
         state = state[key]
     if not isinstance(state, Mapping):
-        raise ValueError(f"checkpoint {name} is not a dict of tensors (got {type(state).__name__})")
-    prefix = str(spec.get("prefix", "") or "")
+        raise ArchitectureError(f"checkpoint {name} is not a dict of tensors (got {type(state).__name__})")
+    prefix = spec.get("prefix", "") or ""
     agent_index = spec.get("agent_index")
     pattern = re.compile(rf"^{re.escape(prefix)}(\d+)\.weight$")
     indices: list = sorted(int(m.group(1)) for k in state if (m := pattern.match(str(k))))
     if not indices and f"{prefix}weight" in state:  # a single torch.nn.Linear
         indices = [""]
     if not indices:
-        raise ValueError(f"checkpoint {name}: no Linear layers '{prefix}<i>.weight' found; "
-                         f"keys: {sorted(map(str, state))[:10]}")
+        raise ArchitectureError(f"checkpoint {name}: no Linear layers '{prefix}<i>.weight' found; keys: "
+                                f"{sorted(map(str, state))[:10]}")
 
-    def tensor(k: str):
-        t = state.get(k)
-        if t is None or not isinstance(t, torch.Tensor):
-            raise ValueError(f"checkpoint {name}: missing tensor {k!r}")
-        if agent_index is not None:
-            if t.dim() < 2 or not 0 <= int(agent_index) < t.shape[0]:
-                raise ValueError(f"checkpoint {name}: tensor {k!r} of shape {tuple(t.shape)} has no agent "
-                                 f"{agent_index} on its leading (agent) axis")
-            t = t[int(agent_index)]
+    def tensor(key: str, stacked_dim: int | None) -> torch.Tensor:
+        """state[key]; with agent_index, this agent's slice of a tensor stacked to ``stacked_dim`` dims."""
+        t = state.get(key)
+        if not isinstance(t, torch.Tensor):
+            raise ArchitectureError(f"checkpoint {name}: missing tensor {key!r}")
+        if agent_index is not None and stacked_dim is not None:
+            if t.dim() != stacked_dim:
+                raise ArchitectureError(
+                    f"checkpoint {name}: tensor {key!r} of shape {tuple(t.shape)} is not stacked per agent "
+                    f"({stacked_dim} dims expected with agent_index; with shared parameters leave it unset)")
+            if agent_index >= t.shape[0]:
+                raise ArchitectureError(f"checkpoint {name}: tensor {key!r} of shape {tuple(t.shape)} has no "
+                                        f"agent {agent_index} on its leading (agent) axis")
+            t = t[agent_index]
         return t.detach().to(torch.float32)
 
-    layers = []
-    sizes = []
+    layers: list[torch.nn.Module] = []
+    sizes: list[int] = []
+    activation = spec.get("activation", "tanh")
     for n_layer, idx in enumerate(indices):
         stem = f"{prefix}{idx}." if idx != "" else prefix
-        w = tensor(f"{stem}weight")
-        b = tensor(f"{stem}bias")
+        w, b = tensor(f"{stem}weight", 3), tensor(f"{stem}bias", 2)
         if w.dim() != 2 or b.shape != (w.shape[0],):
-            raise ValueError(f"checkpoint {name}: layer {idx} has weight {tuple(w.shape)} and bias "
-                             f"{tuple(b.shape)}; expected [out, in] and [out]")
+            raise ArchitectureError(f"checkpoint {name}: layer {idx} has weight {tuple(w.shape)} and bias "
+                                    f"{tuple(b.shape)}; expected [out, in] and [out]")
         if sizes and w.shape[1] != sizes[-1]:
-            raise ValueError(f"checkpoint {name}: layer {idx} takes {w.shape[1]} inputs but the previous "
-                             f"layer gives {sizes[-1]}")
+            raise ArchitectureError(f"checkpoint {name}: layer {idx} takes {w.shape[1]} inputs but the "
+                                    f"previous layer gives {sizes[-1]}")
         if not sizes:
             sizes.append(int(w.shape[1]))
         sizes.append(int(w.shape[0]))
@@ -288,95 +679,110 @@ def _build_mlp(state: Mapping[str, Any], spec: dict, name: str):
             lin.bias.copy_(b)
         layers.append(lin)
         if n_layer < len(indices) - 1:
-            layers.append(_activation(str(spec.get("activation", "tanh"))))
-    body = torch.nn.Sequential(*layers).eval()
+            layers.append(_activation(activation))
 
     std_mode = spec.get("std", "output")
-    mapping = _scale_fn(str(spec.get("scale_mapping", "biased_softplus_1.0")))
-    scale_lb = float(spec.get("scale_lb", 1e-4))
-    if not (math.isfinite(scale_lb) and scale_lb >= 0):
-        raise ValueError(f"architecture for {name}: scale_lb must be finite and >= 0, got {scale_lb!r}")
     out = sizes[-1]
+    std_raw = None
     if std_mode == "output":
         if out % 2:
-            raise ValueError(f"checkpoint {name}: last layer has {out} outputs; with std: output it must be "
-                             "2 * action_dim ([loc, scale])")
+            raise ArchitectureError(f"checkpoint {name}: last layer has {out} outputs; with std: output it must "
+                                    "be 2 * action_dim ([loc, scale])")
         action_dim = out // 2
-        std_param = None
-    elif std_mode == "parameter":
+    else:
         action_dim = out
         std_key = spec.get("std_key", "log_std")
-        std_param = tensor(str(std_key)).reshape(-1)
-        if std_param.shape[0] != action_dim:
-            raise ValueError(f"checkpoint {name}: {std_key!r} has {std_param.shape[0]} values for "
-                             f"{action_dim} action dimensions")
-    else:
-        raise ValueError(f"architecture for {name}: std must be 'output' or 'parameter', got {std_mode!r}")
+        raw = state.get(std_key)
+        # AddStateIndependentNormalScale: one scale tensor [A] (or a scalar) shared by all agents, or [n_agents, A]
+        std_raw = tensor(std_key, 2 if isinstance(raw, torch.Tensor) and raw.dim() == 2 else None)
+        if std_raw.numel() == 1:
+            std_raw = std_raw.reshape(1).expand(action_dim).clone()
+        std_raw = std_raw.reshape(-1)
+        if std_raw.shape[0] != action_dim:
+            raise ArchitectureError(f"checkpoint {name}: {std_key!r} has {std_raw.shape[0]} values for "
+                                    f"{action_dim} action dimensions")
+    default_mapping = "biased_softplus_1.0" if std_mode == "output" else "exp"
+    mapping = ScaleMapping.from_name(spec.get("scale_mapping") or default_mapping)
 
     for field, actual in (("obs_dim", sizes[0]), ("action_dim", action_dim)):
-        if spec.get(field) is not None and int(spec[field]) != actual:
-            raise ValueError(f"architecture for {name} says {field} {spec[field]} but the weights give "
-                             f"{actual}")
-    if spec.get("hidden") is not None and [int(h) for h in spec["hidden"]] != sizes[1:-1]:
-        raise ValueError(f"architecture for {name} says hidden {list(spec['hidden'])} but the weights give "
-                         f"{sizes[1:-1]}")
-
-    class _GaussianMlp(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.body = body
-            if std_param is not None:
-                self.register_buffer("std_raw", std_param.clone())
-
-        def forward(self, x):
-            y = self.body(x)
-            if std_param is None:
-                loc, raw = y[..., :action_dim], y[..., action_dim:]
-            else:
-                loc, raw = y, self.std_raw.expand_as(y)
-            return loc, torch.clamp(mapping(raw), min=scale_lb)
-
-    return _GaussianMlp().eval(), sizes[0], action_dim
+        if spec.get(field) is not None and spec[field] != actual:
+            raise ArchitectureError(f"architecture for {name} says {field} {spec[field]} but the weights give "
+                                    f"{actual}")
+    if spec.get("hidden") is not None and list(spec["hidden"]) != sizes[1:-1]:
+        raise ArchitectureError(f"architecture for {name} says hidden {list(spec['hidden'])} but the weights "
+                                f"give {sizes[1:-1]}")
+    body = torch.nn.Sequential(*layers)
+    return GaussianMLP(body, sizes[0], action_dim, mapping, float(spec.get("scale_lb", 1e-4)), std_raw).eval()
 
 
-def load_policy(path: str | Path, arch: str | Path | Mapping | None = None) -> Policy:
-    """Load a policy file (TorchScript ``.pt`` or a weights-only MLP checkpoint + architecture).
+def _load_torchscript(path: Path, archive: zipfile.ZipFile, name: str) -> Policy:
+    _check_torchscript_archive(archive, name)
+    try:
+        with warnings.catch_warnings():  # torch >= 2.9 marks torch.jit deprecated; it is still supported
+            warnings.simplefilter("ignore", DeprecationWarning)
+            module = torch.jit.load(str(path), map_location="cpu")
+    except (torch.jit.Error, RuntimeError, ValueError) as err:  # ValueError: UnicodeDecodeError of torch's message
+        raise PolicyFileError(f"policy {name}: not a loadable TorchScript archive: {_last_line(err)}") from err
+    verify_torchscript_module(module, name)
+    module.eval()
+    dims = {}
+    for field in ("obs_dim", "action_dim"):
+        value = getattr(module, field, None)
+        if _is_int(value) and value > 0:
+            dims[field] = int(value)
+    return Policy(module, name, dims.get("obs_dim"), dims.get("action_dim"), source="torchscript")
 
-    ``arch`` names the architecture file (or is the mapping itself); by default a ``.yaml``/``.yml``/``.json``
-    next to ``path`` is used when ``path`` is not TorchScript. Raises ValueError with a clear message for a
-    missing file, a file that is neither format, a checkpoint that holds anything but tensors (weights_only
-    refuses to unpickle code) or an architecture that does not match the weights.
+
+def load_policy(path: str | Path, arch: str | Path | Mapping | None = None, *,
+                max_bytes: int = MAX_POLICY_BYTES) -> Policy:
+    """Load a policy file: TorchScript, or a weights-only MLP checkpoint + architecture.
+
+    Guarantee: no Python code from the file runs, and no TorchScript code from it runs before all of it that
+    could run has been checked to be pure tensor math: the archive's declared sizes are checked before any
+    entry is read (``max_bytes``: the file and its declared content; no legacy non-zip format); its pickles
+    may name only TorchScript types and tensor storages; no ``__setstate__`` (the only code torch.jit.load
+    runs); after loading, forward's inlined graph may hold only :data:`ALLOWED_OPS` and no module has hooks.
+    Checkpoints are read with ``torch.load(weights_only=True)``, architectures with ``yaml.safe_load`` / json.
+
+    Args:
+        path: the policy file.
+        arch: architecture file or mapping for a checkpoint; None = a ``.yaml``/``.yml``/``.json`` next to it.
+        max_bytes: the largest file size and total declared archive content accepted, bytes.
+
+    Raises:
+        PolicyFileError: missing, too large, or neither format. UnsafePolicyError (a PolicyFileError): refused
+            by the checks above. ArchitectureError: a malformed architecture or one that does not match.
     """
-    import torch
-
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"policy file {path} not found")
+        raise PolicyFileError(f"policy file {path} not found")
     name = path.name
-    if arch is None and _is_torchscript(path):
-        try:
-            with warnings.catch_warnings():  # torch >= 2.9 marks torch.jit deprecated; it is still supported
-                warnings.simplefilter("ignore", DeprecationWarning)
-                module = torch.jit.load(str(path), map_location="cpu")
-        except Exception as err:
-            raise ValueError(f"policy {name}: not a loadable TorchScript archive: {err}") from err
-        module.eval()
-        dims = {}
-        for field in ("obs_dim", "action_dim"):
-            value = getattr(module, field, None)
-            if isinstance(value, int) and not isinstance(value, bool) and value > 0:
-                dims[field] = value
-        return Policy(module, name, dims.get("obs_dim"), dims.get("action_dim"), source="torchscript")
+    archive = _open_archive(path, max_bytes)
+    if archive is None:
+        raise PolicyFileError(f"policy {name} is not a zip archive: neither TorchScript (torch.jit.save) nor a "
+                              "torch.save checkpoint (legacy non-zip checkpoints are refused; re-save it)")
+    with archive:
+        if _is_torchscript(archive):
+            if arch is not None:
+                raise PolicyFileError(f"policy {name} is TorchScript; it takes no architecture (got {arch})")
+            return _load_torchscript(path, archive, name)
     if arch is None:
         arch = _default_arch(path)
         if arch is None:
-            raise ValueError(f"policy {name} is not TorchScript and no architecture file was given or found "
-                             f"next to it ({path}.yaml/.json or {path.with_suffix('.yaml').name}/.json)")
+            raise PolicyFileError(f"policy {name} is not TorchScript and no architecture file was given or "
+                                  f"found next to it ({path}.yaml/.json or {path.with_suffix('.yaml').name}/.json)")
     spec = _read_arch(arch)
+    _validate_arch(spec, name)
     try:
         state = torch.load(str(path), map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise ValueError(f"policy {name}: cannot load as a weights-only checkpoint "
-                         f"(torch.load(weights_only=True)): {_first_line(err)}") from err
-    module, obs_dim, action_dim = _build_mlp(state, spec, name)
-    return Policy(module, name, obs_dim, action_dim, source="mlp_checkpoint")
+    except (pickle.UnpicklingError, RuntimeError, ValueError, EOFError, OSError, KeyError, TypeError,
+            AttributeError, ImportError) as err:
+        text = str(err)
+        found = re.search(r"GLOBAL ([\w.]+)", text)
+        why = (f"it refers to the Python global {found.group(1)!r}, which is not a tensor type" if found
+               else (text.strip().splitlines() or [repr(err)])[0])
+        raise PolicyFileError(f"policy {name}: cannot load as a weights-only checkpoint "
+                              f"(torch.load(weights_only=True)): {_short(why)}; a checkpoint must be a dict of "
+                              "tensors (torch.save(module.state_dict()))") from err
+    module = build_mlp_policy(state, spec, name)
+    return Policy(module, name, module.obs_dim, module.action_dim, source="mlp_checkpoint")

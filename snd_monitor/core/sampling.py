@@ -19,9 +19,21 @@ Rules (each rejection raises :class:`Rejected` and is counted in ``rejections[re
 * ``stale``: too old to complete: step more than ``max_pending_steps`` behind the newest step; a key whose
   sample already completed without this policy (e.g. a policy that rejoins late); or an entry that continues
   the episode before a reset (from a stream that has not reset yet).
+* ``future_step``: step more than ``max_step_jump`` ahead of the newest step (one bad counter, 2^64 - 1, ...),
+  unless another policy has claimed a step within ``max_step_jump`` of it (a team-wide jump, e.g. after the
+  monitor lost contact, is confirmed by the second policy that reports it; a one-policy team needs no second).
 
 Out-of-order steps are normal (entries from different policies interleave, batches mix steps): any entry not
 older than the horizon is accepted.
+
+A reset inside one :meth:`add_many` call (entries for step 100, then step 0, of one stream) discards the samples
+of the old episode that the same call completed: no sample of an older episode is ever returned after a reset.
+
+Settled steps (:meth:`settled_step`): DDS delivers each (policy, observed agent) stream in order, so a step s is
+settled once every stream of the team (every policy on every observable agent) has reported a step >= s and no
+pending sample has a step <= s; streams more than ``max_pending_steps`` behind the newest step (whose next
+entries would be stale) are left out. No entry for a settled step can still complete a sample (except from a
+stream that is not in step order).
 
 Reset detection: each (policy, observed agent) stream is delivered in order by DDS, so a stream whose step
 jumps back by more than ``reset_jump`` steps is a simulation reset. Then ``resets`` and ``episode`` go up,
@@ -49,16 +61,21 @@ import numpy as np
 __all__ = ["REASONS", "Rejected", "Sample", "SampleAssembler"]
 
 REASONS = ("non_finite", "negative_std", "action_dim_mismatch", "unknown_observed_agent", "unknown_policy",
-           "duplicate", "stale", "malformed")
+           "duplicate", "stale", "future_step", "malformed")
 
 
 class Rejected(ValueError):
-    """An entry the assembler refused: ``reason`` (one of :data:`REASONS`) and ``detail`` (what, whose)."""
+    """An entry the assembler refused.
 
-    def __init__(self, reason: str, detail: str):
+    Carries ``reason`` (one of :data:`REASONS`), ``detail`` (what, whose) and, from
+    :meth:`SampleAssembler.add_many`, ``index`` (the entry's row in the message; None otherwise).
+    """
+
+    def __init__(self, reason: str, detail: str, index: int | None = None):
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
         self.detail = detail
+        self.index = index
 
 
 @dataclass(frozen=True)
@@ -78,6 +95,7 @@ class Sample:
 
     @property
     def observed_agent_id(self) -> str:
+        """Id of the agent whose observation all rows were evaluated on (``key[0]``)."""
         return self.key[0]
 
 
@@ -94,10 +112,15 @@ class _Pending:
 class SampleAssembler:
     """Exact N-way join of policy evaluations into :class:`Sample` objects (see the module docstring)."""
 
+    #: add_many's inlined common case of _place (False: every entry through _place; the two are kept equal on
+    #: hostile streams by test/test_sampling_paths.py)
+    _fast_path = True
+
     def __init__(self, team: Sequence[str] | None = None, max_pending_steps: int = 50, *,
                  action_dim: int | None = None, reset_jump: int = 5,
-                 on_reset: Callable[[int, int], None] | None = None):
-        for name, value, low in (("max_pending_steps", max_pending_steps, 1), ("reset_jump", reset_jump, 0)):
+                 on_reset: Callable[[int, int], None] | None = None, max_step_jump: int = 50):
+        for name, value, low in (("max_pending_steps", max_pending_steps, 1), ("reset_jump", reset_jump, 0),
+                                 ("max_step_jump", max_step_jump, 1)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
                 raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
         if action_dim is not None and (isinstance(action_dim, bool)
@@ -105,6 +128,8 @@ class SampleAssembler:
             raise ValueError(f"action_dim must be None or an int >= 1, got {action_dim!r}")
         self.max_pending_steps = int(max_pending_steps)
         self.reset_jump = int(reset_jump)
+        self.max_step_jump = int(max_step_jump)
+        self._claims: dict[str, int] = {}  # policy -> far-future step it reported (future_step rule)
         self.action_dim = None if action_dim is None else int(action_dim)
         self.on_reset = on_reset
         self.team: tuple[str, ...] = ()
@@ -125,6 +150,7 @@ class SampleAssembler:
         # (policy, observed agent) -> (episode, last step) of that stream
         self._streams: dict[tuple[str, str], tuple[int, int]] = {}
         self._old_streams = False  # streams from an earlier episode may exist
+        self._stream_top: dict[tuple[str, str], int] = {}  # largest accepted step per stream, this episode
         if team is not None:
             self.set_team(team)
 
@@ -150,6 +176,8 @@ class SampleAssembler:
         self.observable = obs
         for stream in [s for s in self._streams if s[0] in left or s[1] not in obs]:
             del self._streams[stream]
+        for stream in [s for s in self._stream_top if s[0] in left or s[1] not in obs]:
+            del self._stream_top[stream]
         completed: list[Sample] = []
         members = set(team)
         for key in sorted(self._pending, key=lambda k: (self._pending[k].step, k)):
@@ -167,9 +195,9 @@ class SampleAssembler:
 
     # -- entries ---------------------------------------------------------------------------------------------
 
-    def _reject(self, reason: str, detail: str) -> Rejected:
+    def _reject(self, reason: str, detail: str, index: int | None = None) -> Rejected:
         self.rejections[reason] += 1
-        return Rejected(reason, detail)
+        return Rejected(reason, detail[:300], index)
 
     def add(self, policy_id: str, observed_agent_id: str, step: int, mean, std) -> list[Sample]:
         """Add one policy's distribution on one observation; returns the samples it completed (0 or 1).
@@ -194,13 +222,12 @@ class SampleAssembler:
         if policy_id not in self.team:
             raise self._reject("unknown_policy", f"{who}: {policy_id!r} is not on the team {list(self.team)}")
         if observed_agent_id not in self.observable:
-            raise self._reject("unknown_observed_agent", f"{who}: {observed_agent_id!r} is not on the team "
-                                                         f"{sorted(self.observable)}")
+            raise self._reject("unknown_observed_agent", f"{who}: not on the team")
         total = float(mu.sum() + sd.sum())
         if not math.isfinite(total) and not (np.isfinite(mu).all() and np.isfinite(sd).all()):
-            raise self._reject("non_finite", f"{who}: mean {mu.tolist()} std {sd.tolist()}")
+            raise self._reject("non_finite", f"{who}: mean/std of {mu.size} values not all finite")
         if (sd < 0).any():
-            raise self._reject("negative_std", f"{who}: std {sd.tolist()}")
+            raise self._reject("negative_std", f"{who}: a std of {mu.size} values is negative")
         if self.action_dim is not None and mu.size != self.action_dim:
             raise self._reject("action_dim_mismatch", f"{who}: {mu.size} action dimensions, the team has "
                                                       f"{self.action_dim}")
@@ -218,22 +245,16 @@ class SampleAssembler:
         sd = np.asarray(std, dtype=np.float64)
         m = len(observed_agent_ids)
         if mu.ndim != 2 or sd.shape != mu.shape or mu.shape[0] != m or len(steps) != m or mu.shape[1] == 0:
-            bad = [self._reject("malformed", f"policy {policy_id!r}: {m} entries but mean {mu.shape}, std "
-                                             f"{sd.shape}, {len(steps)} steps") for _ in range(m)]
-            return [], bad
+            return [], self._reject_all("malformed", m, f"policy {policy_id!r}: {m} entries but mean {mu.shape}, "
+                                                        f"std {sd.shape}, {len(steps)} steps")
         rejected: list[Rejected] = []
-        if policy_id not in self.team:
-            for i in range(m):
-                rejected.append(self._reject("unknown_policy", f"policy {policy_id!r} on "
-                                             f"{observed_agent_ids[i]!r} step {steps[i]}: not on the team "
-                                             f"{list(self.team)}"))
-            return [], rejected
+        if policy_id not in self.team:  # wrong as a whole: counted per entry, one detail
+            return [], self._reject_all("unknown_policy", m, f"policy {policy_id!r}: not on the team "
+                                                             f"{list(self.team)[:16]}")
         if self.action_dim is not None and mu.shape[1] != self.action_dim:
-            for i in range(m):
-                rejected.append(self._reject("action_dim_mismatch", f"policy {policy_id!r} on "
-                                             f"{observed_agent_ids[i]!r} step {steps[i]}: {mu.shape[1]} action "
-                                             f"dimensions, the team has {self.action_dim}"))
-            return [], rejected
+            return [], self._reject_all("action_dim_mismatch", m, f"policy {policy_id!r}: {mu.shape[1]} action "
+                                                                  f"dimensions, the team has {self.action_dim}")
+        episode = self.episode
         if math.isfinite(float(mu.sum() + sd.sum())) and not (sd < 0).any():
             flags = None
         else:
@@ -242,11 +263,14 @@ class SampleAssembler:
         out: list[Sample] = []
         observable = self.observable
         streams = self._streams
+        stream_top = self._stream_top
         pending = self._pending
         done = self._done
         team_size = len(self.team)
         horizon = self.max_pending_steps
         reset_jump = self.reset_jump
+        jump = self.max_step_jump
+        fast = self._fast_path
         for i in range(m):
             observed = observed_agent_ids[i]
             step = steps[i]
@@ -257,17 +281,15 @@ class SampleAssembler:
                 step = int(step)
             if step < 0:
                 rejected.append(self._reject("malformed", f"policy {policy_id!r} on {observed!r}: step "
-                                                          f"{steps[i]!r} must be an int >= 0"))
+                                                          f"{steps[i]!r} must be an int >= 0", i))
                 continue
             if observed not in observable:
                 rejected.append(self._reject("unknown_observed_agent", f"policy {policy_id!r} on {observed!r} "
-                                             f"step {step}: {observed!r} is not on the team "
-                                             f"{sorted(observable)}"))
+                                             f"step {step}: not on the team", i))
                 continue
             if flags is not None and flags[i]:
                 reason = "non_finite" if flags[i] == 1 else "negative_std"
-                rejected.append(self._reject(reason, f"policy {policy_id!r} on {observed!r} step {step}: mean "
-                                                     f"{mu[i].tolist()} std {sd[i].tolist()}"))
+                rejected.append(self._reject(reason, f"policy {policy_id!r} on {observed!r} step {step}", i))
                 continue
             # Fast path = _place's common case, inlined: same episode, no reset, not stale, not completed, not
             # a duplicate. Anything else goes through _place (which rejects it or handles the reset).
@@ -276,16 +298,20 @@ class SampleAssembler:
             last = streams.get(stream)
             newest = self.newest_step
             entry = pending.get(key)
-            if (self._old_streams or self.action_dim is None
+            if (not fast or self._old_streams or self.action_dim is None
                     or (last is not None and (last[0] != self.episode or step + reset_jump < last[1]))
-                    or (newest is not None and step < newest - horizon) or key in done
+                    or (newest is not None and (step < newest - horizon or step > newest + jump)) or key in done
                     or (entry is not None and policy_id in entry.rows)):
                 try:
                     out += self._place(policy_id, observed, step, mu[i], sd[i])
                 except Rejected as err:
+                    err.index = i
                     rejected.append(err)
                 continue
             streams[stream] = (self.episode, step)
+            top = stream_top.get(stream)
+            if top is None or step > top:
+                stream_top[stream] = step
             if entry is None:
                 entry = pending[key] = _Pending(step)
                 keys = self._by_step.get(step)
@@ -302,7 +328,16 @@ class SampleAssembler:
                 if self._episode_start is None:
                     self._episode_start = step
                 self._expire_below(step - horizon)
+        if self.episode != episode:  # a reset inside this message: its old-episode samples are discarded
+            kept = [s for s in out if s.episode == self.episode]
+            self.discarded_by_reset += len(out) - len(kept)
+            out = kept
         return out, rejected
+
+    def _reject_all(self, reason: str, m: int, detail: str) -> list[Rejected]:
+        """A message wrong as a whole: ``m`` rejections counted, one shared detail (no per-entry text)."""
+        self.rejections[reason] += m
+        return [Rejected(reason, detail, i) for i in range(m)]
 
     def _place(self, policy_id: str, observed_agent_id: str, step: int, mu: np.ndarray,
                sd: np.ndarray) -> list[Sample]:
@@ -324,6 +359,8 @@ class SampleAssembler:
                                                 f"episode before the reset at step {self._episode_start} (this "
                                                 "stream has not reset yet)")
         entry = None
+        if not reset_here and self.newest_step is not None and step > self.newest_step + self.max_step_jump:
+            self._check_jump(policy_id, observed_agent_id, step)
         if not reset_here:
             newest = self.newest_step
             if newest is not None and step < newest - self.max_pending_steps:
@@ -345,6 +382,9 @@ class SampleAssembler:
         if reset_here:
             self._start_episode(step)  # (clears every pending sample)
         self._streams[stream] = (self.episode, step)
+        top = self._stream_top.get(stream)
+        if top is None or step > top:
+            self._stream_top[stream] = step
         if entry is None:
             entry = self._pending[key] = _Pending(step)
             keys = self._by_step.get(step)
@@ -459,6 +499,10 @@ class SampleAssembler:
         last_of_stream = by_stream[np.append(~same, True)]
         for e in last_of_stream.tolist():
             self._streams[(team[int(tp[e])], observed_ids[int(oidx[e])])] = (episode, int(st[e]))
+        starts = np.flatnonzero(np.concatenate(([True], ~same)))
+        tops = np.maximum.reduceat(st[by_stream], starts).tolist()
+        for e, top in zip(by_stream[starts].tolist(), tops, strict=True):
+            self._stream_top[(team[int(tp[e])], observed_ids[int(oidx[e])])] = int(top)
         members = frozenset(team)
         cutoff = newest - self.max_pending_steps
         for sample in samples:
@@ -467,13 +511,96 @@ class SampleAssembler:
                 self._done_by_step.setdefault(sample.step, []).append(sample.key)
         return completes, samples
 
+    def _check_jump(self, policy_id: str, observed_agent_id: str, step: int) -> None:
+        """The future_step rule (module docstring): raise Rejected unless another policy confirms the jump."""
+        jump = self.max_step_jump
+        confirmed = len(self.team) <= 1 or any(p != policy_id and abs(s - step) <= jump
+                                               for p, s in self._claims.items())
+        if confirmed:
+            self._claims.clear()
+            return
+        self._claims[policy_id] = step
+        raise self._reject("future_step", f"{self._who(policy_id, observed_agent_id, step)}: more than {jump} "
+                                          f"steps ahead of the newest step {self.newest_step}")
+
+    def acceptable(self, policy_id: str, observed_agent_ids: Sequence[str], steps: Sequence[int], mean,
+                   std) -> bool:
+        """Whether at least one of these entries would pass :meth:`add_many` with ``policy_id`` on the team.
+
+        Checks the value, observed id, step, horizon and future rules (mean, std: [m, A]; m observed ids and
+        steps); changes nothing. Keys that already completed without this policy are not held against it (a
+        policy coming back is often the last to report a step; its next steps need it again).
+        """
+        mu = np.asarray(mean, dtype=np.float64)
+        sd = np.asarray(std, dtype=np.float64)
+        m = len(observed_agent_ids)
+        if mu.ndim != 2 or sd.shape != mu.shape or mu.shape[0] != m or len(steps) != m or mu.shape[1] == 0:
+            return False
+        if self.action_dim is not None and mu.shape[1] != self.action_dim:
+            return False
+        good = np.isfinite(mu).all(axis=1) & np.isfinite(sd).all(axis=1) & (sd >= 0).all(axis=1)
+        newest = self.newest_step
+        for i in np.flatnonzero(good).tolist():
+            step = steps[i]
+            if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
+                continue
+            if observed_agent_ids[i] not in self.observable:
+                continue
+            if newest is not None and not (newest - self.max_pending_steps <= step <= newest + self.max_step_jump):
+                continue
+            return True
+        return False
+
+    def settled_step(self) -> int | None:
+        """The largest settled step (module docstring), or None when none is settled yet."""
+        newest = self.newest_step
+        if newest is None or self._episode_start is None:
+            return None
+        floor = newest - self.max_pending_steps  # streams further behind are left out
+        # _stream_top holds only streams of team policies on observable agents (set_team prunes it)
+        tops = self._stream_top.values()
+        settled = min(tops, default=newest)
+        if settled < floor:
+            settled = min((t for t in tops if t >= floor), default=newest)
+        if len(tops) < len(self.team) * len(self.observable) and self._episode_start - 1 >= floor:
+            settled = min(settled, self._episode_start - 1)  # a stream that has reported nothing yet
+        if self._by_step:
+            settled = min(settled, min(self._by_step) - 1)
+        return settled if settled >= self._episode_start else None
+
+    def reopen(self, samples: Iterable[Sample]) -> None:
+        """Turn completed samples back into pending ones with their rows.
+
+        Used when a policy rejoined: the samples wait for it; if it never reports them they expire.
+        """
+        for s in samples:
+            key = s.key
+            if key in self._pending:
+                continue
+            self._done.pop(key, None)
+            keys = self._done_by_step.get(s.step)
+            if keys is not None and key in keys:
+                keys.remove(key)
+                if not keys:
+                    del self._done_by_step[s.step]
+            entry = self._pending[key] = _Pending(s.step)
+            for row, pid in enumerate(s.agent_ids):
+                entry.rows[pid] = (s.mean[row], s.std[row])
+            self._by_step.setdefault(s.step, set()).add(key)
+            self.completed -= 1
+
     @staticmethod
     def _who(policy_id, observed_agent_id, step) -> str:
         return f"policy {policy_id!r} on {observed_agent_id!r} step {step!r}"
 
     def expire(self, newest_step: int | None = None) -> int:
-        """Expire incomplete samples more than ``max_pending_steps`` behind ``newest_step`` (default: the
-        newest accepted step; a larger value advances it). Returns how many expired now."""
+        """Expire incomplete samples more than ``max_pending_steps`` behind ``newest_step``.
+
+        ``newest_step`` defaults to the newest accepted step; a larger value advances it.
+
+        Returns:
+            How many samples expired now.
+        """
         if newest_step is not None:
             newest_step = int(newest_step)
             if self.newest_step is None or newest_step > self.newest_step:
@@ -489,9 +616,11 @@ class SampleAssembler:
         self._done.clear()
         self._done_by_step.clear()
         self._streams.clear()
+        self._stream_top.clear()
         self._old_streams = False
         self.newest_step = None
         self._episode_start = None
+        self._claims.clear()
 
     # -- internals -------------------------------------------------------------------------------------------
 
@@ -543,7 +672,9 @@ class SampleAssembler:
         self._done_by_step.clear()
         self.episode += 1
         self.resets += 1
+        self._claims.clear()
         self._old_streams = True
+        self._stream_top.clear()
         self.newest_step = step
         self._episode_start = step
         if self.on_reset is not None:

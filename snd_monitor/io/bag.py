@@ -16,25 +16,47 @@ Pure Python (rosbags, mcap, numpy); never imports rclpy. Facts this follows: sha
   deserialiser is the bottleneck of an analysis). The analyser uses it only when the bag's PolicyEvaluation
   definition hashes (RIHS01) to the shipped one; test_bag checks it equals rosbags' decoding.
 * Writing: ``BagWriter`` wraps ``rosbags.rosbag2.Writer`` (metadata version 9 as Jazzy writes it, offered QoS per
-  topic, sqlite3 or mcap storage).
+  topic, sqlite3 or mcap storage). ``flush()`` makes everything written so far survive a SIGKILL of the writing
+  process (sqlite3: a commit, and dirty pages never spill into the file between commits; mcap: the pending chunk
+  is closed and written out); ``write`` flushes by itself every ``FLUSH_BYTES``. A killed writer leaves no
+  ``metadata.yaml``: the reader then reads the storage file directly (a sqlite3 hot journal is rolled back on a
+  private copy first; an MCAP file without summary or footer is read record by record).
 """
 
 from __future__ import annotations
 
 import os
-import re
 import sqlite3
+import struct
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import cache, lru_cache
 from pathlib import Path
 from typing import Any
 
+import apsw
+from mcap.exceptions import McapError
+from rosbags.rosbag2 import ReaderError
+from rosbags.serde import SerdeError
+from rosbags.typesys import TypesysError
+from zstandard import ZstdError
+
+#: What opening or reading a damaged bag can raise: rosbags' and mcap's own errors and what they let through
+#: (I/O, sqlite3 / apsw, zstd; lz4 raises RuntimeError; struct, value, index and overflow errors on truncated
+#: records or corrupted lengths; MemoryError when a corrupted length asks for more than the machine has).
+STORAGE_ERRORS: tuple[type[Exception], ...] = (
+    ReaderError, McapError, OSError, EOFError, sqlite3.Error, apsw.Error, ZstdError, RuntimeError, struct.error,
+    ValueError, KeyError, IndexError, OverflowError, MemoryError,
+)
+#: What decoding one message with a rosbags typestore raises: malformed CDR, or a type the store lacks.
+DECODE_ERRORS: tuple[type[Exception], ...] = (SerdeError, KeyError)
+#: What parsing, registering or hashing a message definition raises (a missing dependency is a KeyError).
+DEFINITION_ERRORS: tuple[type[Exception], ...] = (TypesysError, KeyError, ValueError, OSError)
+
 SND_PACKAGE = "snd_msgs"
 POLICY_EVALUATION = "snd_msgs/msg/PolicyEvaluation"
 OBSERVATION = "snd_msgs/msg/Observation"
 SYSTEM_DIVERSITY = "snd_msgs/msg/SystemDiversity"
-ACTION_DISTRIBUTION = "snd_msgs/msg/ActionDistribution"
 
 STORAGE_SUFFIX = {".mcap": "mcap", ".db3": "sqlite3"}
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -54,13 +76,16 @@ def _repo_msg_dir() -> Path:
 
 
 def package_msg_dir(package: str) -> Path | None:
-    """``share/<package>/msg`` of an ament-indexed package (None when not found). For snd_msgs, falls back to
-    the repository's ``msg_defs/msg`` so a source checkout works without a built workspace."""
+    """``share/<package>/msg`` of an ament-indexed package (None when not found).
+
+    For snd_msgs, falls back to the repository's ``msg_defs/msg`` so a source checkout works without a built
+    workspace.
+    """
     try:
         from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
     except ImportError:  # pragma: no cover - the venv always has it
-        get_package_share_directory = None
-    if get_package_share_directory is not None:
+        pass
+    else:
         try:
             path = Path(get_package_share_directory(package)) / "msg"
             if path.is_dir():
@@ -104,7 +129,7 @@ def _field_type_names(fielddef) -> Iterator[str]:
 
 
 def fallback_fielddefs(typename: str, have: set[str] | None = None) -> dict[str, Any]:
-    """rosbags fielddefs for ``typename`` and every type it needs, from shipped .msg files or the Jazzy store.
+    """Rosbags fielddefs for ``typename`` and every type it needs, from shipped .msg files or the Jazzy store.
 
     Order of preference: ``share/<pkg>/msg/<Name>.msg`` of the package (snd_msgs: also the repo's msg_defs), then
     rosbags' ROS2_JAZZY store. Raises KeyError naming the first type found nowhere.
@@ -133,7 +158,7 @@ def fallback_fielddefs(typename: str, have: set[str] | None = None) -> dict[str,
     return out
 
 
-def snd_typestore():
+def snd_typestore() -> Any:
     """A ROS2_JAZZY typestore with every snd_msgs type (shipped definitions) registered."""
     from rosbags.typesys import Stores, get_typestore
 
@@ -159,8 +184,11 @@ def shipped_hash(typename: str = POLICY_EVALUATION) -> str:
 
 @dataclass
 class TopicInfo:
-    """One recorded topic. ``msgdef``: the bag's definition text ('' if the bag has none); ``count``: messages
-    per the bag's index (None when unknown, e.g. a recovered file); ``qos``: offered QoS profiles (rosbags Qos)."""
+    """One recorded topic.
+
+    ``msgdef``: the bag's definition text ('' if the bag has none); ``count``: messages per the bag's index (None
+    when unknown, e.g. a recovered file); ``qos``: offered QoS profiles (rosbags Qos).
+    """
 
     name: str
     msgtype: str
@@ -200,10 +228,11 @@ class BagReader:
         self.topics: dict[str, TopicInfo] = {}
         self.unknown_topics: dict[str, str] = {}
         self.messages_read = 0
-        self._reader = None  # rosbags Reader when it opened
+        self._reader: Any = None  # rosbags Reader when it opened
         self._files: list[Path] = []  # storage files for the scanner
         self.storage = ""
-        self._store = None
+        self.message_count: int | None = None
+        self._store: Any = None
         self._open()
         self._build_typestore()
 
@@ -236,7 +265,7 @@ class BagReader:
         try:
             reader = Reader(path)
             reader.open()
-        except Exception as err:  # rosbags: ReaderError, FileNotFoundError, yaml errors...
+        except STORAGE_ERRORS as err:
             self.problems.append(f"{path}: rosbags could not open it ({err}); scanning storage files directly")
             if not self._files:
                 raise BagError(f"{path}: {err}") from None
@@ -277,7 +306,7 @@ class BagReader:
 
     @property
     def typestore(self):
-        """rosbags typestore for this bag (built on first use; see the module docstring)."""
+        """Rosbags typestore for this bag (built on first use; see the module docstring)."""
         if self._store is None:
             self._build_typestore()
         return self._store
@@ -302,7 +331,7 @@ class BagReader:
                 defs = {k: v for k, v in defs.items() if k not in store.fielddefs}
                 store.register(defs)
                 info.type_source = "bag"
-            except Exception as err:  # unparsable (e.g. a .srv with '---'), conflicting definitions
+            except DEFINITION_ERRORS as err:  # unparsable (e.g. a .srv with '---'), conflicting definitions
                 self.problems.append(f"topic {info.name}: the bag's definition of {info.msgtype} is unusable "
                                      f"({type(err).__name__}: {err}); trying shipped definitions")
         for info in self.topics.values():
@@ -319,7 +348,7 @@ class BagReader:
                 self.problems.append(f"topic {info.name}: type {info.msgtype} unknown (no definition in the "
                                      f"bag or installed; missing {missing}); skipped")
                 continue
-            except Exception as err:
+            except DEFINITION_ERRORS as err:
                 self.unknown_topics[info.name] = info.msgtype
                 self.problems.append(f"topic {info.name}: type {info.msgtype} unusable ({err}); skipped")
                 continue
@@ -330,7 +359,7 @@ class BagReader:
             if info.digest and info.name not in self.unknown_topics:
                 try:
                     have = store.hash_rihs01(info.msgtype)
-                except Exception:  # pragma: no cover - exotic definitions
+                except DEFINITION_ERRORS:
                     continue
                 if have != info.digest:
                     self.problems.append(f"topic {info.name}: {info.msgtype} definition hash {have} differs "
@@ -348,11 +377,11 @@ class BagReader:
             return False
         try:
             return self.typestore.hash_rihs01(POLICY_EVALUATION) == shipped_hash(POLICY_EVALUATION)
-        except Exception:
+        except DEFINITION_ERRORS:
             return False
 
     def deserialize(self, raw: bytes | memoryview, msgtype: str):
-        """rosbags CDR deserialisation with this bag's typestore (raises on malformed data)."""
+        """Rosbags CDR deserialisation with this bag's typestore; raises one of DECODE_ERRORS on bad data."""
         return self.typestore.deserialize_cdr(raw, msgtype)
 
     # -- messages ----------------------------------------------------------------------------------------------
@@ -377,7 +406,7 @@ class BagReader:
                     self.messages_read += 1
                     yield conn.topic, t_ns, raw
                 return
-            except Exception as err:
+            except STORAGE_ERRORS as err:
                 self.problems.append(f"{self.path}: read failed after {self.messages_read} messages "
                                      f"({type(err).__name__}: {err}); scanning the rest directly")
         for file in self._files:
@@ -419,7 +448,7 @@ class BagReader:
                     record = next(records)
                 except StopIteration:
                     break
-                except Exception as err:
+                except STORAGE_ERRORS as err:
                     if not collect_only:
                         self.problems.append(f"{file}: unreadable after {count} messages ({type(err).__name__}: "
                                              f"{err}); the rest of the file is lost")
@@ -428,7 +457,7 @@ class BagReader:
                 if isinstance(record, Chunk):
                     try:
                         inner = breakup_chunk(record, validate_crc=True)
-                    except Exception as err:
+                    except STORAGE_ERRORS as err:
                         if not collect_only:
                             self.problems.append(f"{file}: a chunk ({record.message_start_time}.."
                                                  f"{record.message_end_time} ns) is unreadable "
@@ -448,16 +477,41 @@ class BagReader:
                         if not collect_only and rec.channel_id in channels:
                             yield channels[rec.channel_id][0], rec.log_time, rec.data
         if count == 0 and not channels:
-            raise BagError(f"{file}: no readable MCAP records")
+            raise BagError(f"{file}: no topic and no message in it (the writer stopped before recording "
+                           f"anything); 0 messages could be read")
 
     def _scan_sqlite(self, file: Path, collect_only: bool) -> Iterator[tuple[str, int, bytes]]:
-        """sqlite rows in rowid order up to the first unreadable page.
+        """Sqlite rows in rowid order up to the first unreadable page.
 
         A truncated file still claims its full page count in the header (offset 28), and sqlite then reports the
         whole image as malformed; a temporary copy with the count set to the pages present reads up to the cut.
         """
         tmp = None
         page_size = 0
+        original = file
+        journal = file.with_name(file.name + "-journal")
+        if journal.is_file() and journal.stat().st_size > 0:
+            # a writer died inside a transaction: let sqlite roll it back, on a private copy (never the bag)
+            import shutil
+            import tempfile
+
+            tmp = tempfile.TemporaryDirectory(prefix="snd_bag_")
+            file = Path(tmp.name) / original.name
+            shutil.copyfile(original, file)
+            shutil.copyfile(journal, file.with_name(file.name + "-journal"))
+            try:
+                db = sqlite3.connect(str(file))
+                try:
+                    db.execute("SELECT count(*) FROM sqlite_master").fetchone()
+                finally:
+                    db.close()
+                if not collect_only:
+                    self.problems.append(f"{original}: an interrupted transaction ({journal.name}) was rolled "
+                                         f"back on a copy (writer killed?); its messages are lost")
+            except sqlite3.Error as err:
+                if not collect_only:
+                    self.problems.append(f"{original}: the hot journal {journal.name} could not be rolled back "
+                                         f"({err}); reading the file as it is")
         with file.open("rb") as fh:
             header = fh.read(100)
         if len(header) == 100:
@@ -469,24 +523,25 @@ class BagReader:
         if page_size and claimed > present:
             import tempfile
 
-            tmp = tempfile.TemporaryDirectory(prefix="snd_bag_")
-            source = Path(tmp.name) / file.name
+            if tmp is None:
+                tmp = tempfile.TemporaryDirectory(prefix="snd_bag_")
+            source = Path(tmp.name) / ("cut_" + file.name)
             with file.open("rb") as src, source.open("wb") as dst:
                 dst.write(src.read(present * page_size))
             with source.open("r+b") as dst:
                 dst.seek(28)
                 dst.write(present.to_bytes(4, "big"))
             if not collect_only:
-                self.problems.append(f"{file}: truncated ({present} of {claimed} sqlite pages present)")
+                self.problems.append(f"{original}: truncated ({present} of {claimed} sqlite pages present)")
         try:
             db = sqlite3.connect(f"file:{source}?mode=ro&immutable=1", uri=True)
         except sqlite3.Error as err:
-            raise BagError(f"{file}: sqlite cannot open it ({err})") from None
+            raise BagError(f"{original}: sqlite cannot open it ({err})") from None
         try:
             try:
                 topic_rows = db.execute("SELECT id, name, type FROM topics").fetchall()
             except sqlite3.Error as err:
-                raise BagError(f"{file}: topics table unreadable ({err})") from None
+                raise BagError(f"{original}: topics table unreadable ({err})") from None
             defs: dict[str, tuple[str, str, str]] = {}
             try:
                 for name, enc, text, digest in db.execute(
@@ -519,7 +574,7 @@ class BagReader:
             rows = [r for r in rows if r[0] > last_id and r[1] in names]
             for _rowid, tid, t_ns, data in rows:
                 yield names[tid], t_ns, data
-            self.problems.append(f"{file}: sqlite b-tree unreadable after {count} rows ({reason}); "
+            self.problems.append(f"{original}: sqlite b-tree unreadable after {count} rows ({reason}); "
                                  f"{len(rows)} more rows recovered from intact leaf pages, the rest is lost")
         finally:
             db.close()
@@ -527,6 +582,7 @@ class BagReader:
                 tmp.cleanup()
 
     def close(self) -> None:
+        """Close the underlying rosbags reader (idempotent)."""
         if self._reader is not None:
             try:
                 self._reader.close()
@@ -541,7 +597,7 @@ class BagReader:
 
 
 def _varint(buf: bytes, pos: int) -> tuple[int, int]:
-    """sqlite varint (big-endian 7-bit groups, 9th byte full) at ``pos`` -> (value, next pos)."""
+    """Sqlite varint (big-endian 7-bit groups, 9th byte full) at ``pos`` -> (value, next pos)."""
     value = 0
     for i in range(9):
         b = buf[pos + i]
@@ -620,12 +676,19 @@ def qos_profile(reliable: bool = True, transient_local: bool = False, depth: int
                inf, inf, QosLiveliness.AUTOMATIC, inf, False)
 
 
+#: ``BagWriter.write`` commits a sqlite3 bag once this many message bytes are pending (bounds the uncommitted pages
+#: it keeps in memory; rosbags' MCAP writer writes a chunk out every 1 MiB by itself).
+FLUSH_BYTES = 1 << 20
+
+
 class BagWriter:
     """Write a rosbag2 directory (metadata version 9, like Jazzy) with rosbags. Context manager.
 
     ``add_topic(topic, msgtype, qos=[...])`` registers a topic (definition from ``typestore``, default: the
     Jazzy store + snd_msgs + other ament-indexed packages' shipped .msg files); ``write(topic, t_ns, data)`` takes
-    raw CDR bytes (as an rclpy raw subscription delivers them) or a rosbags message object.
+    raw CDR bytes (as an rclpy raw subscription delivers them) or a rosbags message object. ``flush()`` puts
+    everything written so far into the storage file (see the module docstring); a recorder calls it
+    periodically, so a SIGKILL loses at most the last period.
     """
 
     def __init__(self, path: str | os.PathLike, storage: str = "mcap", typestore=None):
@@ -644,6 +707,17 @@ class BagWriter:
         self._conns: dict[str, Any] = {}
         self.counts: dict[str, int] = {}
         self.closed = False
+        self._pending_bytes = 0
+        backend: Any = self._writer.storage  # rosbags' storage writer: its private members are used below
+        needed = ("conn",) if storage_is_sqlite(backend) else ("bio", "chunk", "close_chunk")
+        if backend is None or not all(hasattr(backend, name) for name in needed):
+            raise BagError(f"rosbags {self._writer!r}: unsupported writer internals (expected rosbags 0.11.x)")
+        self._sqlite = storage_is_sqlite(backend)
+        if self._sqlite:
+            # keep uncommitted pages out of the file, so the file is always the last commit (a reader may open
+            # it immutable, ignoring the journal); commits happen in flush()
+            backend.conn.execute("PRAGMA cache_spill=OFF")
+        self.flush()
 
     def ensure_type(self, msgtype: str) -> None:
         """Register ``msgtype`` (and dependencies) in the typestore from shipped definitions if missing."""
@@ -651,6 +725,7 @@ class BagWriter:
             self.typestore.register(fallback_fielddefs(msgtype, set(self.typestore.fielddefs)))
 
     def add_topic(self, topic: str, msgtype: str, qos: Sequence = ()) -> None:
+        """Add a connection for ``topic`` of type ``msgtype`` offering QoS profiles ``qos``; ValueError if present."""
         if topic in self._conns:
             raise ValueError(f"topic {topic} already added")
         self.ensure_type(msgtype)
@@ -658,15 +733,36 @@ class BagWriter:
                                                          offered_qos_profiles=list(qos))
         self.counts[topic] = 0
 
-    def has_topic(self, topic: str) -> bool:
-        return topic in self._conns
-
     def write(self, topic: str, t_ns: int, data) -> None:
+        """Write one message at ``t_ns`` (ns): CDR bytes as they are, or a rosbags message object serialised first."""
         conn = self._conns[topic]
         if not isinstance(data, (bytes, bytearray, memoryview)):
             data = self.typestore.serialize_cdr(data, conn.msgtype)
         self._writer.write(conn, int(t_ns), data)
         self.counts[topic] += 1
+        self._pending_bytes += len(data)
+        if self._pending_bytes >= FLUSH_BYTES and self._sqlite:  # rosbags writes an MCAP chunk every 1 MiB itself
+            self.flush()
+
+    def flush(self) -> None:
+        """Make every message written so far survive a crash of this process (not of the OS: no fsync).
+
+        sqlite3: commit the open transaction. mcap: close the pending chunk (schemas, channels, messages) and
+        write it to the file; a chunk without messages gets message times 0 (MCAP spec). No-op once closed.
+        """
+        if self.closed:
+            return
+        storage: Any = self._writer.storage
+        if storage_is_sqlite(storage):
+            storage.conn.commit()
+        else:
+            chunk = storage.chunk
+            if chunk.bio.tell():
+                if not chunk.msgs:
+                    chunk.message_start_time = chunk.message_end_time = 0
+                storage.close_chunk()
+            storage.bio.flush()
+        self._pending_bytes = 0
 
     def close(self) -> None:
         """Close the storage and write metadata.yaml (idempotent)."""
@@ -681,6 +777,7 @@ class BagWriter:
         self.close()
 
 
-def topic_matches(topic: str, patterns: Sequence[str]) -> bool:
-    """True if ``topic`` fully matches one of the regular expressions."""
-    return any(re.fullmatch(p, topic) for p in patterns)
+def storage_is_sqlite(storage) -> bool:
+    """True for rosbags' sqlite3 storage writer, False for its mcap writer."""
+    return type(storage).__name__ == "Sqlite3Writer"
+

@@ -1,12 +1,14 @@
-"""Decoding serialized snd_msgs/PolicyEvaluation without building message objects: one place for the CDR
-layout, used by the live monitor (raw subscriptions) and the bag analyser (recorded payloads). Pure (struct,
-numpy); no rclpy, no rosbags.
+"""Decoding serialized snd_msgs/PolicyEvaluation without building message objects.
+
+One place for the CDR layout, used by the live monitor (raw subscriptions) and the bag analyser (recorded
+payloads). Pure (struct, numpy); no rclpy, no rosbags.
 
 Layout (little-endian XCDR1 as rmw_fastrtps sends it and rosbag2 stores it; alignment relative to the byte after
 the 4-byte encapsulation header): Header{int32 sec, uint32 nanosec, string frame_id}, string agent_id, uint32
 count, then per ActionDistribution: string observed_agent_id, pad to 8, uint64 observation_step, uint32 n + n
 float32 (mean), uint32 k + k float32 (std). Strings are uint32 length (including the NUL) + bytes.
 
+* :func:`peek_entry_count`: the declared number of distributions, in O(1) (size limits before decoding).
 * :func:`decode_policy_evaluation` -> (agent_id, [(observed_agent_id, step, mean float32[n], std float32[k])]).
 * :func:`decode_policy_evaluation_batch` -> :class:`PolicyEvaluationBatch`, means and stds as [m, A] arrays
   gathered in one numpy call (the monitor's form).
@@ -48,15 +50,21 @@ class _Layout(NamedTuple):
 
 
 def _walk(buf: bytes, structural: bool = False) -> _Layout:
-    """Walk a PolicyEvaluation payload, checking every bound. Raises CdrError on a truncated, big-endian or
-    inconsistent payload. With ``structural``, also records the byte ranges that decide the walk: bytes 0-1
-    (encapsulation), every length/count field and the id strings' bytes."""
+    """Walk a PolicyEvaluation payload, checking every bound, and return its field offsets.
+
+    Offsets are byte offsets into ``buf`` (encapsulation header included). With ``structural``, also records
+    the byte ranges that decide the walk: bytes 0-1 (encapsulation), every length/count field and the id
+    strings' bytes (``_Layout.structural``; None without it).
+
+    Raises:
+        CdrError: truncated, big-endian or inconsistent payload.
+    """
     size = len(buf)
     if size < 20 or buf[0] != 0 or buf[1] != 1:
         raise CdrError("not a little-endian CDR payload" if size >= 2 else "payload too short")
     base = 4
     u32 = _U32.unpack_from
-    ranges = [range(0, 2), range(12, 16)] if structural else None
+    ranges: list[range] = [range(0, 2), range(12, 16)] if structural else []
     try:
         _sec, _nsec, n = _HEADER.unpack_from(buf, base)
         pos = 12 + n  # relative offset after frame_id
@@ -114,7 +122,33 @@ def _walk(buf: bytes, structural: bool = False) -> _Layout:
         raise CdrError(f"truncated payload ({err})") from None
     except UnicodeDecodeError as err:
         raise CdrError(f"string is not UTF-8 ({err})") from None
-    return _Layout(agent_id, observed, step_off, mean_off, mean_len, std_off, std_len, ranges)
+    return _Layout(agent_id, observed, step_off, mean_off, mean_len, std_off, std_len,
+                   ranges if structural else None)
+
+
+def peek_entry_count(raw: bytes | memoryview) -> int:
+    """The number of distributions a PolicyEvaluation payload declares, read in O(1).
+
+    Reads the header, agent_id and the count field only, so an oversized message can be refused before it is
+    walked.
+
+    Raises:
+        CdrError: those fields are out of bounds.
+    """
+    size = len(raw)
+    if size < 20 or raw[0] != 0 or raw[1] != 1:
+        raise CdrError("not a little-endian CDR payload" if size >= 2 else "payload too short")
+    try:
+        (n,) = _U32.unpack_from(raw, 12)
+        pos = 12 + n
+        pos += -pos & 3
+        (n,) = _U32.unpack_from(raw, 4 + pos)
+        pos += 4 + n
+        pos += -pos & 3
+        (count,) = _U32.unpack_from(raw, 4 + pos)
+    except struct.error as err:
+        raise CdrError(f"truncated payload ({err})") from None
+    return count
 
 
 def _steps(buf: bytes, step_off: list) -> list[int]:
@@ -122,8 +156,15 @@ def _steps(buf: bytes, step_off: list) -> list[int]:
 
 
 def decode_policy_evaluation(raw: bytes | memoryview) -> tuple[str, list[tuple[str, int, np.ndarray, np.ndarray]]]:
-    """(agent_id, [(observed_agent_id, observation_step, mean float32[n], std float32[k]), ...]); header
-    skipped. Raises CdrError (a ValueError) on a malformed payload."""
+    """Decode one PolicyEvaluation payload into its agent id and per-distribution entries.
+
+    Returns:
+        (agent_id, [(observed_agent_id, observation_step, mean float32[n], std float32[k]), ...]); the
+        header is skipped. The arrays are read-only views into the payload bytes.
+
+    Raises:
+        CdrError: (a ValueError) malformed payload.
+    """
     buf = raw if isinstance(raw, bytes) else bytes(raw)
     lay = _walk(buf)
     frombuffer = np.frombuffer
@@ -135,9 +176,12 @@ def decode_policy_evaluation(raw: bytes | memoryview) -> tuple[str, list[tuple[s
 
 
 class PolicyEvaluationBatch:
-    """A decoded PolicyEvaluation: ``agent_id``, per entry ``observed`` (str) and ``steps`` (int), and either
-    ``mean``/``std`` float32 [m, A] (every entry has A values in both) or, for ragged input, ``ragged`` =
-    list of per-entry (mean float32[n], std float32[k])."""
+    """A decoded PolicyEvaluation, entries as columns.
+
+    Holds ``agent_id``, per entry ``observed`` (str) and ``steps`` (int), and either ``mean``/``std`` float32
+    [m, A] (every entry has A values in both) or, for ragged input, ``ragged`` = list of per-entry
+    (mean float32[n], std float32[k]).
+    """
 
     __slots__ = ("agent_id", "observed", "steps", "mean", "std", "ragged")
 
@@ -151,8 +195,14 @@ class PolicyEvaluationBatch:
 
 
 def decode_policy_evaluation_batch(raw: bytes | memoryview) -> PolicyEvaluationBatch:
-    """The payload as a :class:`PolicyEvaluationBatch`: one walk, then a single numpy gather for all means and
-    stds when every entry has the same length A in both (ragged per-entry arrays otherwise)."""
+    """Decode a payload into a :class:`PolicyEvaluationBatch`.
+
+    One walk, then a single numpy gather for all means and stds ([m, A] float32) when every entry has the same
+    length A in both (ragged per-entry arrays otherwise).
+
+    Raises:
+        CdrError: malformed payload.
+    """
     buf = raw if isinstance(raw, bytes) else bytes(raw)
     lay = _walk(buf)
     steps = _steps(buf, lay.step_off)
@@ -171,19 +221,25 @@ def decode_policy_evaluation_batch(raw: bytes | memoryview) -> PolicyEvaluationB
 
 
 def _evaluation_layout(buf: bytes):
-    """Where a decodable PolicyEvaluation payload keeps its fields: (structural byte indices, agent_id, observed
-    ids, step offsets, mean offsets, mean lengths, std offsets, std lengths). *Structural* bytes decide the walk
-    and its strings, so two payloads of equal size with equal structural bytes decode to the same ids at the
-    same offsets."""
+    """Where a decodable PolicyEvaluation payload keeps its fields.
+
+    Returns (structural byte indices intp[S], agent_id, observed ids, step offsets, mean offsets, mean lengths,
+    std offsets, std lengths); offsets in bytes into ``buf``. *Structural* bytes decide the walk and its
+    strings, so two payloads of equal size with equal structural bytes decode to the same ids at the same
+    offsets.
+    """
     lay = _walk(buf, structural=True)
+    assert lay.structural is not None  # asked for above
     cols = np.fromiter((i for r in lay.structural for i in r), dtype=np.intp)
     return cols, lay.agent_id, lay.observed, lay.step_off, lay.mean_off, lay.mean_len, lay.std_off, lay.std_len
 
 
 @dataclass
 class PolicyEvaluationColumns:
-    """Many PolicyEvaluation payloads decoded into columns; entries of message i are
-    ``offsets[i]:offsets[i + 1]`` (none for an undecodable message, whose error is in ``errors``).
+    """Many PolicyEvaluation payloads decoded into columns.
+
+    Entries of message i are ``offsets[i]:offsets[i + 1]`` (none for an undecodable message, whose error is in
+    ``errors``, keyed by message index).
 
     agent_ids [M] (None where undecodable); names: the observed ids; observed_index [E] into names;
     steps [E] uint64; mean, std [E, A] float32 (every entry of every decodable message has A values in both).
@@ -200,8 +256,10 @@ class PolicyEvaluationColumns:
 
 
 class EvaluationLayoutCache:
-    """Fast path for streams whose PolicyEvaluation payloads repeat a layout (a policy node publishes the same
-    observed ids every step): per stream, the layout of the last payload ``learn`` was given.
+    """Fast path for streams whose PolicyEvaluation payloads repeat a layout.
+
+    A policy node publishes the same observed ids every step; per stream, the cache keeps the layout of the
+    last payload ``learn`` was given.
 
     ``lookup(stream, raw)`` returns (agent_id, observed tuple, steps list[int], mean, std float32 [m, A]) when
     ``raw`` has the learnt payload's size and structural bytes (see :func:`_evaluation_layout`): any decoder
@@ -211,10 +269,15 @@ class EvaluationLayoutCache:
     ``learn`` it. ``learn`` expects a payload that decoder accepted.
     """
 
-    def __init__(self):
+    def __init__(self) -> None:
         self._layouts: dict = {}
 
     def learn(self, stream, raw: bytes) -> None:
+        """Remember the layout of ``raw`` (a payload the decoder accepted) for ``stream``.
+
+        Forgets the stream's layout instead when ``raw`` has no entries or its means and stds do not all have
+        one common length A > 0.
+        """
         buf = bytes(raw)
         cols, agent_id, observed, step_off, mean_off, mean_len, _std_off, std_len = layout = _evaluation_layout(buf)
         lengths = set(mean_len) | set(std_len)
@@ -230,6 +293,12 @@ class EvaluationLayoutCache:
             (np.asarray(layout[6])[:, None] + values).reshape(-1), action_dim)
 
     def lookup(self, stream, raw: bytes):
+        """Read ``raw`` at the learnt layout of ``stream``, or return None when it does not match.
+
+        Returns:
+            (agent_id, observed tuple[str], steps list[int], mean float32 [m, A], std float32 [m, A]) when
+            ``raw`` has the learnt payload's size and structural bytes; None otherwise (decode it the slow way).
+        """
         layout = self._layouts.get(stream)
         if layout is None or len(raw) != layout[0]:
             return None
@@ -336,11 +405,11 @@ def decode_policy_evaluation_columns(raws: Sequence[bytes]) -> PolicyEvaluationC
         std[where] = arr[:, (np.asarray(std_off)[:, None] + value_cols).reshape(-1)].copy().view(
             "<f4").reshape(len(idx), m, action_dim)
         observed_index[where] = np.array([names.setdefault(o, len(names)) for o in observed], dtype=np.int64)
-    for i, entries in singles.items():
-        if entries is None:
+    for i, decoded in singles.items():
+        if decoded is None:
             continue
         lo = int(offsets[i])
-        for j, (o, step, mu, sd) in enumerate(entries):
+        for j, (o, step, mu, sd) in enumerate(decoded):
             steps[lo + j] = step
             mean[lo + j] = mu
             std[lo + j] = sd

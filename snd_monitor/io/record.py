@@ -10,8 +10,12 @@ writes it, with each topic's offered QoS (the publishers' profiles at subscripti
 re-creates latched topics. The subscription QoS adapts to the publishers like ``ros2 bag record``: RELIABLE
 only if every publisher is reliable, TRANSIENT_LOCAL only if every publisher is, KEEP_LAST --depth.
 SIGINT/SIGTERM (or --duration) stops cleanly: the executor is drained of messages already delivered, the writer
-closed and metadata.yaml written. Types come from the installed interface packages (share/<pkg>/msg) or the
-Jazzy store (snd_monitor.io.bag); a topic whose type cannot be resolved is reported and skipped.
+closed and metadata.yaml written. Durability: every --flush-period s (default 0.5) the bag is flushed (sqlite3:
+commit; mcap: the pending chunk is written), so a recorder killed with SIGKILL (or by the OOM killer) keeps every
+message it received more than flush period + one spin (50 ms) before the kill (not an OS crash: no fsync); such
+a bag has no metadata.yaml, and ``analyze`` / ``BagReader`` read its storage file directly. Types come from the
+installed interface packages (share/<pkg>/msg) or the Jazzy store (snd_monitor.io.bag); a topic whose type
+cannot be resolved is reported and skipped.
 """
 
 from __future__ import annotations
@@ -24,12 +28,21 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from snd_monitor.io.bag import STORAGE_CHOICES, BagWriter
+from rosbags.rosbag2 import WriterError
+
+from snd_monitor.io.bag import DEFINITION_ERRORS, STORAGE_CHOICES, BagWriter
+
+#: What importing a topic's message class and adding it to the bag raises: unknown package or class, bad type
+#: name, no usable definition, a connection rosbags refuses.
+TYPE_ERRORS: tuple[type[Exception], ...] = (ImportError, AttributeError, WriterError, *DEFINITION_ERRORS)
 
 INTERNAL_TOPICS = ("/rosout", "/parameter_events")
+#: Default --flush-period, s: what a SIGKILL can lose (plus one 50 ms spin).
+FLUSH_PERIOD_S = 0.5
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``record`` command line (topics, regexes or --all, output directory, storage)."""
     p = argparse.ArgumentParser(prog="record", description="Record ROS 2 topics into a rosbag2 directory "
                                 "(metadata v9, QoS recorded) without rosbag2.")
     p.add_argument("topics", nargs="*", metavar="TOPIC", help="topic names to record")
@@ -44,11 +57,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--discovery-period", type=float, default=0.25, metavar="S", help="topic discovery period")
     p.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds (0 = until "
                    "SIGINT)")
+    p.add_argument("--flush-period", type=float, default=FLUSH_PERIOD_S, metavar="S", help="write what was "
+                   "received to the storage file every S seconds, so a killed recorder loses at most the last S "
+                   f"(default {FLUSH_PERIOD_S})")
     return p
 
 
 def _to_rosbags_qos(profile):
-    """rclpy QoSProfile -> rosbags Qos (enum values shared by name)."""
+    """Rclpy QoSProfile -> rosbags Qos (enum values shared by name)."""
     from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 
     def t(duration) -> QosTime:
@@ -98,6 +114,7 @@ class Recorder:
         self.received = 0
 
     def wanted(self, topic: str) -> bool:
+        """Whether ``topic`` is to be recorded (named, matched by a regex, or --all except ROS-internal topics)."""
         if topic in self.explicit:
             return True
         if self.record_all and topic not in INTERNAL_TOPICS:
@@ -105,6 +122,7 @@ class Recorder:
         return any(r.fullmatch(topic) for r in self.regexes)
 
     def discover(self) -> None:
+        """Subscribe to every wanted topic now in the graph (one type each; others are skipped with a reason)."""
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
         for topic, types in self.node.get_topic_names_and_types():
@@ -120,7 +138,7 @@ class Recorder:
             try:
                 cls = _message_class(msgtype)
                 self.writer.add_topic(topic, msgtype, qos=[_to_rosbags_qos(p.qos_profile) for p in pubs])
-            except Exception as err:  # unknown package, definition not found, bad type name
+            except TYPE_ERRORS as err:
                 self._skip(topic, f"type {msgtype} unavailable ({type(err).__name__}: {err})")
                 continue
             reliable = all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in pubs)
@@ -147,10 +165,12 @@ class Recorder:
         return on_message
 
     def missing(self) -> list[str]:
+        """Topics named on the command line that are neither recorded nor skipped yet."""
         return [t for t in self.explicit if t not in self.subs and t not in self.skipped]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``record``: records until SIGINT/SIGTERM; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     ros_args: list[str] = []
     if "--ros-args" in argv:
@@ -169,8 +189,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.output.exists():
         print(f"record: error: {args.output} exists already (a bag directory is never overwritten)", file=sys.stderr)
         return 2
-    if args.depth < 1 or not args.discovery_period > 0:
-        print("record: error: --depth must be >= 1 and --discovery-period > 0", file=sys.stderr)
+    if args.depth < 1 or not args.discovery_period > 0 or not 0 < args.flush_period <= 3600:
+        print("record: error: --depth must be >= 1, --discovery-period > 0 and --flush-period in (0, 3600] s",
+              file=sys.stderr)
         return 2
 
     import rclpy
@@ -193,9 +214,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     started = time.monotonic()
     try:
         next_discovery = 0.0
+        next_flush = started + args.flush_period
         warned = False
         while not stop["flag"]:
             now = time.monotonic()
+            if now >= next_flush:
+                writer.flush()
+                next_flush = now + args.flush_period
             if now >= next_discovery:
                 recorder.discover()
                 next_discovery = now + args.discovery_period

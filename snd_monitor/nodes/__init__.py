@@ -1,1 +1,1 @@
-"""ROS 2 node shells (``class X(Node)``) around the core: the policy node and the monitor, and shared QoS/parameter helpers."""
+"""ROS 2 node shells (``class X(Node)``) around the core: policy node, policy host, monitor; QoS and parameters."""

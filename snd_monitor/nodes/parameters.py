@@ -126,7 +126,8 @@ def declare_parameters(node: Any, specs: Sequence[ParamSpec],
         if reason:
             raise ValueError(reason)
         values[spec.name] = value
-    unknown = sorted(set(overrides) - set(by_name) - _BUILTIN - {n for n in overrides if n.startswith("qos_overrides.")})
+    qos = {n for n in overrides if n.startswith("qos_overrides.")}
+    unknown = sorted(set(overrides) - set(by_name) - _BUILTIN - qos)
     if unknown:
         node.get_logger().warning(
             f"ignoring unknown parameter(s) {', '.join(unknown)} (misspelled?); known: {', '.join(by_name)}")

@@ -1,16 +1,28 @@
 """Small rclpy-side helpers shared by the nodes and tools: message <-> plain data, QoS profiles, node main().
 
-Everything here imports rclpy lazily or is rclpy-specific; the metric core never imports this module.
+rclpy-side code: the pure core (``snd_monitor.core``) never imports this module.
 """
 
 from __future__ import annotations
 
 import array
+import math
+import os
+import re
+import signal
 import sys
+import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import rclpy
+from ament_index_python.packages import get_package_prefix
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
+from rclpy.signals import SignalHandlerOptions
 
 
 def message_to_dict(msg: Any) -> Any:
@@ -32,24 +44,133 @@ def float32_array(values: Any) -> array.array:
     return array.array("f", np.asarray(values, dtype=np.float32).tobytes())
 
 
-def float64_array(values: Any) -> array.array:
-    """A ``float64[]`` field value from any array-like."""
-    return array.array("d", np.asarray(values, dtype=np.float64).tobytes())
+#: Agent ids become topic names /<id>/...: letters, digits, '_' and '/', not starting with a digit.
+AGENT_ID_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
+
+
+def validate_agent_ids(ids: Any, what: str) -> list[str]:
+    """``ids`` as a list of valid, distinct agent ids; ValueError naming parameter ``what`` otherwise."""
+    out = []
+    for a in ids:
+        if not isinstance(a, str) or not AGENT_ID_RE.match(a):
+            raise ValueError(f"parameter {what!r}: {a!r} is not a valid agent id (letters, digits, '_', '/'; "
+                             "not starting with a digit)")
+        out.append(a)
+    if len(set(out)) != len(out):
+        raise ValueError(f"parameter {what!r}: duplicate agent ids in {out}")
+    return out
+
+
+class ThrottledLog:
+    """At most one log line per ``key`` every ``period`` s, with the count of calls it swallowed.
+
+    The check is a dict lookup and a clock read (about 0.3 us), unlike rclpy's ``throttle_duration_sec``,
+    which inspects the caller's frame on every call (~0.3 ms) even when it logs nothing. Lines are cut to
+    ``max_chars`` characters.
+
+    Args:
+        logger: an rclpy logger (``node.get_logger()``).
+        period: seconds between two lines of the same key.
+        max_chars: longest line logged.
+    """
+
+    def __init__(self, logger: Any, period: float = 2.0, max_chars: int = 400):
+        self.logger = logger
+        self.period = period
+        self.max_chars = max_chars
+        self._last: dict[str, float] = {}
+        self._swallowed: dict[str, int] = {}
+
+    def __call__(self, level: str, key: str, text: str | Callable[[], str]) -> None:
+        """Log ``text`` (a string, or a callable building it only when logged) at ``level``: error, warning or info."""
+        now = time.monotonic()
+        if now - self._last.get(key, -math.inf) < self.period:
+            self._swallowed[key] = self._swallowed.get(key, 0) + 1
+            return
+        self._last[key] = now
+        line = text() if callable(text) else text
+        if len(line) > self.max_chars:
+            line = line[: self.max_chars - 3] + "..."
+        swallowed = self._swallowed.pop(key, 0)
+        if swallowed:
+            line += f" (+{swallowed} similar in the last {self.period:g} s)"
+        # one call site per severity: rclpy caches each call site's severity and raises if it changes
+        if level == "error":
+            self.logger.error(line)
+        elif level == "warning":
+            self.logger.warning(line)
+        else:
+            self.logger.info(line)
+
+
+#: Longest time a node's executor waits before it looks at the stop flag (s): Ctrl-C latency, ~10 idle wakeups/s.
+STOP_POLL_S = 0.1
+
+
+class StopFlag:
+    """SIGINT/SIGTERM handler that only records the request.
+
+    No exception is raised inside a callback or ``destroy_node``, and the ROS context stays valid until the node is
+    destroyed.
+
+    The first signal asks the spin loop to stop; later ones are ignored while the node cleans up, except that
+    the ``force_after``-th signal ends the process at once with exit code 130 (a cleanup that hangs).
+    """
+
+    def __init__(self, force_after: int = 3):
+        self.count = 0
+        self.force_after = force_after
+
+    def __call__(self, signum: int, _frame: Any) -> None:
+        """Record a SIGINT/SIGTERM; exit at once (status 130) after ``force_after`` of them."""
+        self.count += 1
+        if self.count >= self.force_after:
+            os._exit(130)
+
+    @property
+    def stopped(self) -> bool:
+        """Whether a stop was requested."""
+        return self.count > 0
+
+    def install(self) -> None:
+        """Handle SIGINT and SIGTERM with this object from now on."""
+        signal.signal(signal.SIGINT, self)
+        signal.signal(signal.SIGTERM, self)
+
+    @staticmethod
+    def ignore_from_now_on() -> None:
+        """SIG_IGN for SIGINT/SIGTERM.
+
+        Python's finalisation resets Python-level handlers to SIG_DFL, so a late Ctrl-C would otherwise kill the
+        exiting process with -2 while DDS is torn down.
+        """
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def run_node(make_node: Callable[[], Any], argv: list[str] | None = None,
              executor: str | None = "single") -> int:
-    """Standard Jazzy-safe node main: init, build, spin until SIGINT/shutdown, clean up. Returns an exit code.
+    """Standard node main: init, build, spin until SIGINT/SIGTERM or shutdown, clean up. Returns an exit code.
 
-    ``make_node`` may raise ``ValueError`` for a bad parameter: printed as a clear startup error (exit 2).
-    Jazzy (rclpy 7.1) has no ``with rclpy.init()``; we use init/try_shutdown explicitly. ``executor`` is
-    "single" or "events"; None takes the node's ``executor_kind`` attribute (a node parameter), else "single".
+    Shutdown order (Ctrl-C once or twice gives exit 0): rclpy's own signal handlers are not installed (they
+    shut the context down asynchronously, so a timer callback still running publishes on an invalid context,
+    and they raise KeyboardInterrupt wherever Python happens to be, e.g. in ``destroy_node``); a
+    :class:`StopFlag` records the signal, the executor spins in slices of ``STOP_POLL_S`` and stops between
+    callbacks, then ``node.close()`` (if any), ``destroy_node`` and ``rclpy.try_shutdown`` run with further
+    signals ignored, and SIG_IGN from then on (interpreter finalisation would restore SIG_DFL).
+
+    Args:
+        make_node: builds the node; may raise ``ValueError`` for a bad parameter, printed as one clear
+            startup error (exit 2).
+        argv: command line (default ``sys.argv``).
+        executor: "single" or "events"; None takes the node's ``executor_kind`` attribute, else "single".
+            Never multi-threaded.
     """
-    import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-
-    rclpy.init(args=argv if argv is not None else sys.argv)
+    stop = StopFlag()
+    rclpy.init(args=argv if argv is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+    stop.install()
     node = None
+    exe = None
     try:
         try:
             node = make_node()
@@ -58,16 +179,12 @@ def run_node(make_node: Callable[[], Any], argv: list[str] | None = None,
             return 2
         if executor is None:
             executor = getattr(node, "executor_kind", "single")
-        if executor == "events":
-            from rclpy.experimental import EventsExecutor
-
-            exe = EventsExecutor()
-        else:
-            exe = SingleThreadedExecutor()
+        exe = EventsExecutor() if executor == "events" else SingleThreadedExecutor()
         exe.add_node(node)
         try:
-            exe.spin()
-        except (KeyboardInterrupt, ExternalShutdownException):
+            while not stop.stopped and rclpy.ok():
+                exe.spin_once(timeout_sec=STOP_POLL_S)
+        except ExternalShutdownException:
             pass
         return 0
     finally:
@@ -75,8 +192,13 @@ def run_node(make_node: Callable[[], Any], argv: list[str] | None = None,
             close = getattr(node, "close", None)
             if close is not None:
                 close()
+            if exe is not None:
+                exe.remove_node(node)
             node.destroy_node()
+        if exe is not None:
+            exe.shutdown()
         rclpy.try_shutdown()
+        stop.ignore_from_now_on()
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -93,7 +215,14 @@ REPORT_DEPTH = 10
 
 
 def stream_qos(depth: int = STREAM_DEPTH):
-    """RELIABLE, KEEP_LAST ``depth``, VOLATILE: per-robot observation / policy_evaluation / action streams."""
+    """RELIABLE, KEEP_LAST ``depth``, VOLATILE: per-robot observation / policy_evaluation / action streams.
+
+    RELIABLE for all three (measured over lossy links, README "Measured (network namespaces, this machine)"): a
+    lost BEST_EFFORT action or observation costs the lockstep sim a whole ``action_timeout`` (0.5 s) and a lost
+    evaluation a whole sample, while a RELIABLE one is repaired within a few heartbeats with
+    config/fastdds_robot_team.xml (at 5 % loss: every sample delivered, p99 latency 32 ms; best effort lost
+    5.3 %). Without that profile a repair waits for Fast DDS's 3 s heartbeat.
+    """
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
@@ -108,72 +237,13 @@ def latched_qos():
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
-def declare_typed_parameters(node: Any, specs: list[tuple[str, Any, str, str]]) -> dict[str, Any]:
-    """Declare parameters with explicit types and defaults; returns ``{name: value}``.
-
-    ``specs``: ``(name, default, type, description)`` with type one of bool, int, double, string,
-    string_array, double_array. An override of the wrong type (``-p evaluate_every:=abc``) raises ValueError
-    naming the parameter, so the node constructor fails with a clear startup error. Empty arrays are
-    declared by type (rclpy would otherwise infer BYTE_ARRAY) and read back as ``[]``.
-    """
-    from rcl_interfaces.msg import ParameterDescriptor
-    from rclpy.exceptions import ParameterException
-    from rclpy.parameter import Parameter
-
-    types = {"bool": Parameter.Type.BOOL, "int": Parameter.Type.INTEGER, "double": Parameter.Type.DOUBLE,
-             "string": Parameter.Type.STRING, "string_array": Parameter.Type.STRING_ARRAY,
-             "double_array": Parameter.Type.DOUBLE_ARRAY}
-    values: dict[str, Any] = {}
-    for name, default, type_name, description in specs:
-        ptype = types[type_name]
-        descriptor = ParameterDescriptor(description=f"{description} ({type_name}, default {default!r})",
-                                         type=ptype.value)
-        try:
-            if isinstance(default, list) and not default:
-                param = node.declare_parameter(name, ptype, descriptor)
-            else:
-                param = node.declare_parameter(name, default, descriptor)
-        except ParameterException as err:
-            raise ValueError(f"parameter {name!r} must be {type_name}: {err}") from err
-        value = param.value
-        if value is None:
-            value = default
-        if type_name.endswith("_array"):
-            value = list(value)
-        values[name] = value
-    return values
-
-
-def lazy_node_factory(make_class: Callable[[], type], doc: str) -> Callable[..., Any]:
-    """A function that builds a node of the class ``make_class()`` returns, creating that class on first use, so
-    importing a node module needs no rclpy (the class body subclasses rclpy.node.Node).
-
-    Keyword arguments go to rclpy.node.Node (namespace, parameter_overrides, context, ...)."""
-    made: list[type] = []
-
-    def factory(**kwargs: Any) -> Any:
-        if not made:
-            made.append(make_class())
-        return made[0](**kwargs)
-
-    factory.__doc__ = doc
-    return factory
-
-
 def publish_diagnostics(node: Any, publisher: Any, statuses: list) -> None:
     """Publish ``statuses`` (diagnostic_msgs/DiagnosticStatus) as one DiagnosticArray stamped with the node's clock."""
-    from diagnostic_msgs.msg import DiagnosticArray
-
     arr = DiagnosticArray(status=statuses)
     arr.header.stamp = node.get_clock().now().to_msg()
     publisher.publish(arr)
 
 
 def package_executable(name: str) -> str:
-    """Path of an installed snd_monitor executable, found the way `ros2 run` finds it (ament index prefix +
-    lib/snd_monitor/)."""
-    from pathlib import Path
-
-    from ament_index_python.packages import get_package_prefix
-
+    """Path of installed snd_monitor executable ``name`` (ament index prefix + lib/snd_monitor/, as `ros2 run`)."""
     return str(Path(get_package_prefix("snd_monitor")) / "lib" / "snd_monitor" / name)

@@ -1,5 +1,6 @@
-"""Offline SND analysis of rosbag2 recordings: ``analyze BAG [BAG ...] --out DIR`` (also ``python -m
-snd_monitor.tools.analyze``).
+"""Offline SND analysis of rosbag2 recordings.
+
+``analyze BAG [BAG ...] --out DIR`` (also ``python -m snd_monitor.tools.analyze``).
 
 Data flow (one way, the live monitor's): recorded PolicyEvaluation entries -> ``SampleAssembler`` (the monitor's
 exact join on (observed_agent_id, step)) -> complete samples -> ``DiversityWindow`` (the monitor's metric core)
@@ -15,10 +16,12 @@ window then holds the samples with step in [e' - W + 1, e'], e' = the newest sam
 eviction rule); ``first_step``/``last_step`` are the smallest/largest sample step in it. A row is skipped when
 no sample was added since the previous one (identical content).
 
-Live comparison: every recorded SystemDiversity message is recomputed from the samples with step in
-[first_step, last_step] (same episode), rows restricted to ``msg.agent_ids`` in that order, in a fresh
-``DiversityWindow`` with the message's metric; the report holds the largest |live - recomputed| of snd, hse and
-the matrix. No rclpy import anywhere in this module.
+Live comparison: every recorded SystemDiversity message is recomputed by ``pipeline.Replay`` from the entries the
+monitor's rules accepted (same admission code: agent_id = topic, size, then the assembler): the samples with step
+in [first_step, last_step] of its episode that have rows for every one of ``msg.agent_ids``, which is the live
+window's content by the monitor's settled-step commit rule (snd_monitor.core.pipeline). The report holds the
+largest |live - recomputed| of snd, hse and the matrix over the reports with the same sample count.
+No rclpy import anywhere in this module.
 """
 
 from __future__ import annotations
@@ -34,10 +37,22 @@ from collections import Counter, defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from snd_monitor.core.diversity import SYMMETRIC_METRICS, DiversityWindow
+from snd_monitor.core.pipeline import (
+    SETTINGS,
+    DiversityPipeline,
+    PipelineConfig,
+    Replay,
+    agent_of_topic,
+    check_setting,
+)
+from snd_monitor.core.sampling import Rejected, Sample, SampleAssembler
 from snd_monitor.io.bag import (
+    DECODE_ERRORS,
     OBSERVATION,
     POLICY_EVALUATION,
     SYSTEM_DIVERSITY,
@@ -45,13 +60,14 @@ from snd_monitor.io.bag import (
     BagReader,
 )
 from snd_monitor.io.cdr import CdrError, decode_policy_evaluation, decode_policy_evaluation_columns
-from snd_monitor.core.diversity import HSE_CLUSTERINGS, SYMMETRIC_METRICS, DiversityWindow
-from snd_monitor.core.sampling import Rejected, SampleAssembler
+
+#: What decoding one PolicyEvaluation raises: the numpy decoder's CdrError, or rosbags' decode errors.
+PE_DECODE_ERRORS: tuple[type[Exception], ...] = (CdrError, *DECODE_ERRORS)
 
 CSV_COLUMNS = ("first_step", "last_step", "snd", "hse", "n_agents", "samples", "bag", "episode", "window_end",
                "t_s", "agent_ids")
 
-# Disturbance topics (see docs/readme/analysis.md): exact names or any topic ending in /disturbance or /wind,
+# Disturbance topics (README, "Analysing a recording"): exact names or any topic ending in /disturbance or /wind,
 # with one of these types. Numeric values are marked where they change; every String message is an event.
 DISTURBANCE_NAMES = ("/sim/disturbance", "/wind")
 DISTURBANCE_SUFFIXES = ("/disturbance", "/wind")
@@ -60,6 +76,7 @@ DISTURBANCE_TYPES = ("std_msgs/msg/Float64", "std_msgs/msg/Float32", "std_msgs/m
 
 
 def is_disturbance_topic(topic: str, msgtype: str) -> bool:
+    """Whether ``topic`` of type ``msgtype`` carries disturbances (e.g. observation noise) to mark on the plots."""
     return msgtype in DISTURBANCE_TYPES and (topic in DISTURBANCE_NAMES or topic.endswith(DISTURBANCE_SUFFIXES))
 
 
@@ -68,38 +85,59 @@ def natural_key(text: str):
     return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", text)]
 
 
+#: analyze's default for ``--stride`` (the pipeline's publish_every): a row every 10 steps, not every step.
+DEFAULT_STRIDE = 10
+_PIPELINE_DEFAULTS = PipelineConfig()
+
+
 @dataclass
 class Config:
-    """Analysis parameters. window/stride in observation steps; metric/hse_clustering as in diversity.py."""
+    """Analysis parameters.
 
-    window: int = 100
-    stride: int = 10
-    metric: str = "wasserstein"
-    hse_clustering: str = "single"
-    max_pending_steps: int = 50
+    The pipeline's offline settings (snd_monitor.core.pipeline.SETTINGS, the monitor's parameters; ``stride`` is its
+    publish_every) and the central-mode policies.
+    """
+
+    window: int = _PIPELINE_DEFAULTS.window
+    stride: int = DEFAULT_STRIDE
+    metric: str = _PIPELINE_DEFAULTS.metric
+    hse_clustering: str = _PIPELINE_DEFAULTS.hse_clustering
+    max_pending_steps: int = _PIPELINE_DEFAULTS.max_pending_steps
+    reset_jump: int = _PIPELINE_DEFAULTS.reset_jump
+    max_step_jump: int = _PIPELINE_DEFAULTS.max_step_jump
+    action_dim: int = _PIPELINE_DEFAULTS.action_dim
+    max_entries: int = _PIPELINE_DEFAULTS.max_entries
     policies: list[tuple[str, str]] = field(default_factory=list)  # (agent id, path) for central mode
 
+    def pipeline_config(self, **changes) -> PipelineConfig:
+        """The equivalent PipelineConfig (``changes`` override, e.g. a live report's metric)."""
+        values = {s.name: getattr(self, "stride" if s.name == "publish_every" else s.name) for s in SETTINGS
+                  if s.offline}
+        values.update(changes)
+        return PipelineConfig(**values)
+
     def check(self) -> None:
-        for name in ("window", "stride", "max_pending_steps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be an int >= 1, got {value!r}")
-        if self.metric not in SYMMETRIC_METRICS:
-            raise ValueError(f"--metric must be one of {SYMMETRIC_METRICS}, got {self.metric!r}")
-        if self.hse_clustering not in HSE_CLUSTERINGS:
-            raise ValueError(f"--hse-clustering must be one of {HSE_CLUSTERINGS}, got {self.hse_clustering!r}")
+        """Raise ValueError naming the option when an offline setting is out of its range."""
+        for s in SETTINGS:
+            if not s.offline:
+                continue
+            name = "stride" if s.name == "publish_every" else s.name
+            reason = check_setting(s, getattr(self, name))
+            if reason:
+                raise ValueError(f"--{name.replace('_', '-')}: {reason}")
 
 
 @dataclass
 class TimedSample:
-    """A complete sample (sampling.Sample) and the bag time (ns) of the entry that completed it."""
+    """A complete sample and the bag time (ns) of the entry that completed it."""
 
-    sample: object
+    sample: Sample
     t_ns: int
 
 
 @dataclass
 class WindowRow:
+    """One report window of a bag: step range, SND, HSE, agent and sample counts, episode."""
     first_step: int
     last_step: int
     snd: float
@@ -137,6 +175,7 @@ class BagResult:
     problems: list[str] = field(default_factory=list)
     unknown_topics: dict = field(default_factory=dict)
     live: list[dict] = field(default_factory=list)  # one per recorded SystemDiversity message
+    replay: Replay | None = None  # accepted entries for compare_live (None: every entry is in ``samples``)
     live_summary: dict = field(default_factory=dict)
     disturbances: list[dict] = field(default_factory=list)
     episode_offsets: dict = field(default_factory=dict)  # episode -> step offset on the plotting timeline
@@ -145,6 +184,7 @@ class BagResult:
 
     @property
     def usable(self) -> bool:
+        """Whether the bag gave samples and no error."""
         return not self.error and bool(self.samples)
 
 
@@ -181,12 +221,8 @@ class _Progress:
 
 
 def _team_from_topics(topics: Sequence[str]) -> list[str]:
-    """Agent ids from /<id>/policy_evaluation topic names (the naming convention of the policy nodes)."""
-    ids = []
-    for t in topics:
-        parts = [p for p in t.split("/") if p]
-        if len(parts) >= 2:
-            ids.append(parts[-2])
+    """Agent ids from /<id>/policy_evaluation topic names (as the monitor names them: agent_of_topic)."""
+    ids = [a for a in (agent_of_topic(t) for t in topics) if a]
     return sorted(dict.fromkeys(ids), key=natural_key)
 
 
@@ -222,6 +258,7 @@ def read_bag(path: str | Path, config: Config, label: str | None = None, progres
         obs_topics = reader.topics_of_type(OBSERVATION)
         snd_topics = reader.topics_of_type(SYSTEM_DIVERSITY)
         dist_topics = [t for t, info in reader.topics.items() if is_disturbance_topic(t, info.msgtype)]
+        policies = policies or {}
         central = bool(policies)
         if central and not obs_topics:
             result.error = (f"{path}: --policies given but the bag has no snd_msgs/msg/Observation topic "
@@ -237,14 +274,19 @@ def read_bag(path: str | Path, config: Config, label: str | None = None, progres
             return result
         result.mode = "central" if central else "policy_evaluation"
         team = sorted(policies, key=natural_key) if central else _team_from_topics(pe_topics)
-        assembler = SampleAssembler(team, max_pending_steps=config.max_pending_steps)
+        admission = DiversityPipeline(config.pipeline_config(), team)  # the monitor's whole-message rules
+        assembler = SampleAssembler(team, max_pending_steps=config.max_pending_steps,
+                                    action_dim=config.action_dim or None, reset_jump=config.reset_jump,
+                                    max_step_jump=config.max_step_jump)
+        replay = result.replay = Replay()
         fast = {t: reader.fast_policy_evaluation(t) for t in pe_topics}
         want = set(snd_topics) | set(dist_topics) | (set(obs_topics) if central else set(pe_topics))
-        counts = Counter()
+        counts: Counter[str] = Counter()
         malformed: Counter[str] = Counter()
+        refused_messages: Counter[str] = Counter()
         per_topic: Counter[str] = Counter()
         observations: list[tuple[int, str, int, np.ndarray]] = []
-        last_value: dict[str, object] = {}
+        last_value: dict[str, Any] = {}
         bar = _Progress(reader.message_count, reader.label, progress)
         samples = result.samples
         time_step = []
@@ -253,18 +295,28 @@ def read_bag(path: str | Path, config: Config, label: str | None = None, progres
         # them after the loop (_join_deferred); the assembler sees only them, so the order is unchanged
         deferred: list[tuple[int, str, int, bytes]] | None = [] if all(fast.values()) else None
 
-        def feed(policy_id, dists, t_ns):
-            """The per-entry join of one decoded PolicyEvaluation (in bag order)."""
+        def feed(topic, policy_id, dists, t_ns):
+            """Join one decoded PolicyEvaluation's entries (in bag order) into samples.
+
+            The monitor's whole-message checks come first (agent_id = the topic's agent, size).
+            """
             counts["policy_evaluations"] += 1
-            if policy_id not in assembler.team:
-                team = sorted({*assembler.team, policy_id}, key=natural_key)
-                samples.extend(TimedSample(s, t_ns) for s in assembler.set_team(team))
+            dists = list(dists)
+            refused = admission.admit(agent_of_topic(topic), policy_id, len(dists))
+            if refused is not None:
+                assembler.rejections[refused[0]] += max(1, len(dists))
+                counts["distributions"] += len(dists)
+                if refused_messages[refused[0]] < 3:
+                    problems.append((counts["policy_evaluations"], f"{topic}: {refused[0]}: {refused[1]}"))
+                refused_messages[refused[0]] += 1
+                return
             for observed, step, mean, std in dists:
                 counts["distributions"] += 1
                 try:
                     done = assembler.add(policy_id, observed, step, mean, std)
                 except Rejected:
                     continue
+                replay.add(assembler.episode, policy_id, observed, step, mean, std)
                 if done:
                     for s in done:
                         samples.append(TimedSample(s, t_ns))
@@ -295,16 +347,16 @@ def read_bag(path: str | Path, config: Config, label: str | None = None, progres
                             policy_id = msg.agent_id
                             dists = [(d.observed_agent_id, int(d.observation_step), d.mean, d.std)
                                      for d in msg.distributions]
-                    except (CdrError, Exception) as err:  # rosbags raises assorted errors on bad bytes
+                    except PE_DECODE_ERRORS as err:
                         undecodable(number, topic, t_ns, err)
                         continue
-                    feed(policy_id, dists, t_ns)
+                    feed(topic, policy_id, dists, t_ns)
                 elif msgtype == OBSERVATION:
                     try:
                         msg = reader.deserialize(raw, msgtype)
                         data = np.asarray(msg.data, dtype=np.float32)
                         observations.append((t_ns, str(msg.agent_id), int(msg.step), data))
-                    except Exception as err:
+                    except DECODE_ERRORS as err:
                         malformed[topic] += 1
                         if malformed[topic] <= 3:
                             problems.append((number, f"{topic}: undecodable Observation at t={t_ns} ns ({err})"))
@@ -312,14 +364,14 @@ def read_bag(path: str | Path, config: Config, label: str | None = None, progres
                     try:
                         msg = reader.deserialize(raw, msgtype)
                         result.live.append(_live_dict(topic, t_ns, msg))
-                    except Exception as err:
+                    except DECODE_ERRORS as err:
                         malformed[topic] += 1
                         problems.append((number, f"{topic}: undecodable SystemDiversity at t={t_ns} ns "
                                                  f"({err})"))
                 else:
                     try:
                         msg = reader.deserialize(raw, msgtype)
-                    except Exception:
+                    except DECODE_ERRORS:
                         malformed[topic] += 1
                         continue
                     value = msg.data
@@ -333,7 +385,9 @@ def read_bag(path: str | Path, config: Config, label: str | None = None, progres
         finally:
             bar.close()
         if deferred:
-            _join_deferred(deferred, assembler, feed, undecodable, counts, samples, time_step)
+            if _join_deferred(deferred, assembler, feed, undecodable, counts, samples, time_step,
+                              config.max_entries):
+                result.replay = None  # clean: every entry is in a sample; compare_live replays the samples
         result.problems.extend(text for _number, text in sorted(problems, key=lambda item: item[0]))
         if central:
             samples.extend(_central_samples(assembler, policies, observations, counts, result.problems))
@@ -358,10 +412,14 @@ def read_bag(path: str | Path, config: Config, label: str | None = None, progres
             "discarded_by_reset": assembler.discarded_by_reset,
             "resets": assembler.resets,
             "malformed_messages": dict(sorted(malformed.items())),
+            "refused_messages": dict(sorted(refused_messages.items())),
             "team": list(assembler.team),
         }
         result.raw_time_step = time_step
-    if not result.samples:
+    if not result.samples and result.messages_read == 0:
+        result.error = (f"{path}: 0 messages could be read (topics: {sorted(result.topics) or 'none'}"
+                        f"{'; ' + result.problems[0] if result.problems else ''})")
+    elif not result.samples:
         c = result.counts
         result.error = (f"{path}: no complete sample (every policy of the team {c['team']} on one "
                         f"observation) could be assembled; rejected: {c['rejected'] or 'none'}, "
@@ -370,14 +428,15 @@ def read_bag(path: str | Path, config: Config, label: str | None = None, progres
 
 
 def _join_deferred(deferred, assembler: SampleAssembler, feed, undecodable, counts: Counter, samples: list,
-                   time_step: list) -> None:
+                   time_step: list, max_entries: int) -> bool:
     """Decode the gathered PolicyEvaluation payloads in columns and join them, exactly as the per-entry path.
 
     ``deferred``: (message number, topic, t_ns, raw) in bag order. When every decodable message comes from a
     team policy and :meth:`SampleAssembler.add_clean` accepts the whole stream as clean, the samples come from
     its vectorised join (proven and tested equal to ``add`` entry by entry); otherwise, or when the payloads do
     not decode to one action dimension, every message goes through ``feed`` (the per-entry path) in bag order.
-    Undecodable messages are reported through ``undecodable`` either way.
+    Undecodable messages are reported through ``undecodable`` either way. Returns True when the vectorised join
+    took the whole stream.
     """
     columns = decode_policy_evaluation_columns([raw for _n, _topic, _t, raw in deferred])
     if columns is None:  # mixed action dimensions: message by message, the original way
@@ -387,15 +446,17 @@ def _join_deferred(deferred, assembler: SampleAssembler, feed, undecodable, coun
             except CdrError as err:
                 undecodable(number, topic, t_ns, err)
                 continue
-            feed(policy_id, dists, t_ns)
-        return
-    for i, err in sorted(columns.errors.items()):
+            feed(topic, policy_id, dists, t_ns)
+        return False
+    for i, error in sorted(columns.errors.items()):
         number, topic, t_ns, _raw = deferred[i]
-        undecodable(number, topic, t_ns, err)
+        undecodable(number, topic, t_ns, error)
     decoded = [i for i, a in enumerate(columns.agent_ids) if a is not None]
     offsets = columns.offsets
     policy_ids = sorted({columns.agent_ids[i] for i in decoded})
-    if decoded and set(policy_ids) <= set(assembler.team):
+    admitted = all(columns.agent_ids[i] == agent_of_topic(deferred[i][1]) for i in decoded)
+    if decoded and admitted and set(policy_ids) <= set(assembler.team) \
+            and int(np.diff(offsets).max(initial=0)) <= max_entries:
         per_message = np.zeros(len(deferred), dtype=np.int64)
         position = {p: k for k, p in enumerate(policy_ids)}
         per_message[decoded] = [position[columns.agent_ids[i]] for i in decoded]
@@ -411,13 +472,14 @@ def _join_deferred(deferred, assembler: SampleAssembler, feed, undecodable, coun
                 t_ns = deferred[i][2]
                 samples.append(TimedSample(s, t_ns))
                 time_step.append((t_ns, s.episode, s.step))
-            return
+            return True
     names = columns.names
     for i in decoded:
         lo, hi = int(offsets[i]), int(offsets[i + 1])
         observed = [names[k] for k in columns.observed_index[lo:hi].tolist()]
-        dists = zip(observed, columns.steps[lo:hi].tolist(), columns.mean[lo:hi], columns.std[lo:hi], strict=True)
-        feed(columns.agent_ids[i], dists, deferred[i][2])
+        entries = zip(observed, columns.steps[lo:hi].tolist(), columns.mean[lo:hi], columns.std[lo:hi], strict=True)
+        feed(deferred[i][1], columns.agent_ids[i], entries, deferred[i][2])
+    return False
 
 
 def _live_dict(topic: str, t_ns: int, msg) -> dict:
@@ -433,8 +495,10 @@ def _live_dict(topic: str, t_ns: int, msg) -> dict:
 
 def _central_samples(assembler: SampleAssembler, policies: dict, observations, counts: Counter,
                      problems: list[str]) -> list[TimedSample]:
-    """Evaluate every policy on every recorded observation (one batched pass per policy and observation size)
-    and feed the entries to the assembler in bag order."""
+    """Evaluate every policy on every recorded observation and feed the entries to the assembler in bag order.
+
+    One batched pass per policy and observation size.
+    """
     out: list[TimedSample] = []
     if not observations:
         return out
@@ -532,10 +596,11 @@ def compute_windows(samples: Sequence[TimedSample], config: Config, start_ns: in
             _add_chunk(window, items, i, stop)
             last_t = items[stop - 1].t_ns
             i = stop
-            if len(window) == 0:
+            first, last = window.first_step, window.last_step  # None only when the window is empty
+            if first is None or last is None:
                 continue
             names, matrix, snd_v, hse_v, contrib = _window_values(window, config.hse_clustering)
-            rows.append(WindowRow(first_step=int(window.first_step), last_step=int(window.last_step), snd=snd_v,
+            rows.append(WindowRow(first_step=int(first), last_step=int(last), snd=snd_v,
                                   hse=hse_v, n_agents=len(names), samples=len(window), episode=episode,
                                   window_end=int(end), t_s=(last_t - t0) / 1e9, agent_ids=names, matrix=matrix,
                                   contributions=contrib))
@@ -566,41 +631,29 @@ def whole_bag(samples: Sequence[TimedSample], config: Config):
     return _window_values(window, config.hse_clustering)
 
 
-def _recompute(items: Sequence[TimedSample], live: dict, config: Config) -> dict:
-    """SND/HSE/matrix of ``items`` restricted to ``live['agent_ids']`` (that order), fresh DiversityWindow."""
-    from snd_monitor.core.diversity import hse as hse_fn
-
-    want = live["agent_ids"]
-    metric = live["metric"] if live["metric"] in SYMMETRIC_METRICS else config.metric
-    window = DiversityWindow(metric)
-    for ts in items:
-        s = ts.sample
-        rows = [s.agent_ids.index(a) for a in want if a in s.agent_ids]
-        if rows:
-            window.add(s.key, s.mean[rows], s.std[rows], [s.agent_ids[r] for r in rows], s.step)
-    if not len(window):
-        return {"samples": 0, "snd": math.nan, "hse": math.nan, "agent_ids": [], "matrix": None}
-    names, matrix, snd_v, _h, _c = _window_values(window, live["hse_clustering"], order=want)
-    hse_v = hse_fn(matrix, clustering=live["hse_clustering"]) if len(names) >= 2 else math.nan
-    return {"samples": len(window), "snd": snd_v, "hse": hse_v, "agent_ids": list(names), "matrix": matrix}
-
-
 def compare_live(result: BagResult, config: Config) -> dict:
-    """Recompute every recorded SystemDiversity window and fill ``result.live[*]['recomputed']``; returns the
-    summary. ``compared`` and the ``max_abs_diff_*`` values cover the reports whose sample set is known exactly
-    (every sample of the step range had completed: sample_set "all"). A report made while part of its range was
-    still incomplete held the samples completed by then *in the monitor's arrival order*, which a recording
-    (the recorder's order) cannot always reproduce: those are matched by count ("before_report",
-    "first_to_complete") and summarised apart (``guessed``, ``max_abs_diff_snd_guessed``)."""
+    """Recompute every recorded SystemDiversity report and fill ``result.live[*]['recomputed']``; returns the summary.
+
+    A live report is the monitor's window, whose content is every complete sample with step in
+    [first_step, last_step] over exactly ``agent_ids`` (the settled-step commit rule of
+    snd_monitor.core.pipeline): :class:`~snd_monitor.core.pipeline.Replay` rebuilds it from the recorded entries
+    the monitor's rules accepted. The report's episode is the latest one that started before it. ``compared``
+    counts the reports with the same sample count (sample_set "all"); ``sample_count_mismatches`` the others
+    (entries the recorder and the monitor did not both receive, or a stream out of step order; the monitor's
+    /diagnostics ``late_samples`` counts the latter).
+    """
     if not result.live:
         return {}
+    replay = result.replay
+    if replay is None:
+        replay = Replay()
+        for ts in result.samples:
+            replay.add_sample(ts.sample)
     episodes = _episodes(result.samples)
     starts = {ep: min(ts.t_ns for ts in items) for ep, items in episodes.items()}
-    steps = {ep: np.array([ts.sample.step for ts in items]) for ep, items in episodes.items()}
-    cache: dict[tuple, dict] = {}  # the 'all samples in range' recomputation per distinct window
+    cache: dict[tuple, dict] = {}
     worst = {"snd": 0.0, "hse": 0.0, "matrix": 0.0}
-    compared = guessed = mismatched_samples = unmatched = 0
-    worst_guessed = 0.0
+    compared = mismatched = unmatched = 0
     for live in result.live:
         candidates = [ep for ep, t in starts.items() if t <= live["t_ns"]] or list(episodes)[:1]
         if not candidates:
@@ -609,37 +662,23 @@ def compare_live(result: BagResult, config: Config) -> dict:
             continue
         ep = candidates[-1]
         live["episode"] = ep
-        key = (ep, live["first_step"], live["last_step"], tuple(live["agent_ids"]), live["metric"],
-               live["hse_clustering"])
-        lo = int(np.searchsorted(steps[ep], live["first_step"], "left"))
-        hi = int(np.searchsorted(steps[ep], live["last_step"], "right"))
-        items = episodes[ep][lo:hi]
+        metric = live["metric"] if live["metric"] in SYMMETRIC_METRICS else config.metric
+        key = (ep, live["first_step"], live["last_step"], tuple(live["agent_ids"]), metric, live["hse_clustering"])
         rec = cache.get(key)
         if rec is None:
-            rec = cache[key] = _recompute(items, live, config)
-            rec["sample_set"] = "all"
-        if rec["samples"] != live["samples"]:
-            # the monitor reported before every sample of its step range had completed: its window held the
-            # samples completed by then. Try those recorded before the report, then the first n to complete.
-            before = [ts for ts in items if ts.t_ns <= live["t_ns"]]
-            first_n = sorted(items, key=lambda ts: ts.t_ns)[:live["samples"]]
-            for name, subset in (("before_report", before), ("first_to_complete", first_n)):
-                if len(subset) == live["samples"]:
-                    rec = _recompute(subset, live, config)
-                    rec["sample_set"] = name
-                    break
-            else:
-                rec = dict(rec, sample_set="mismatch")
+            rep = replay.recompute(ep, live["first_step"], live["last_step"], live["agent_ids"],
+                                   config.pipeline_config(metric=metric, hse_clustering=live["hse_clustering"]))
+            rec = {"samples": 0, "snd": math.nan, "hse": math.nan, "agent_ids": [], "matrix": None} if rep is None \
+                else {"samples": rep.samples, "snd": rep.snd, "hse": rep.hse, "agent_ids": list(rep.agent_ids),
+                      "matrix": rep.matrix}
+            cache[key] = rec
+        rec = dict(rec, sample_set="all" if rec["samples"] == live["samples"] else "mismatch")
         live["recomputed"] = rec
-        if rec["samples"] != live["samples"]:
-            mismatched_samples += 1  # a different sample set: its difference is not a disagreement of the core
-            continue
         if rec["samples"] == 0 or not math.isfinite(rec["snd"]):
             unmatched += 1
             continue
-        if rec["sample_set"] != "all":
-            guessed += 1
-            worst_guessed = max(worst_guessed, abs(rec["snd"] - live["snd"]))
+        if rec["samples"] != live["samples"]:
+            mismatched += 1
             continue
         compared += 1
         worst["snd"] = max(worst["snd"], abs(rec["snd"] - live["snd"]))
@@ -647,10 +686,9 @@ def compare_live(result: BagResult, config: Config) -> dict:
             worst["hse"] = max(worst["hse"], abs(rec["hse"] - live["hse"]))
         if live["matrix"] is not None and rec["agent_ids"] == live["agent_ids"]:
             worst["matrix"] = max(worst["matrix"], float(np.nanmax(np.abs(rec["matrix"] - live["matrix"]))))
-    return {"messages": len(result.live), "compared": compared, "guessed": guessed,
-            "sample_count_mismatches": mismatched_samples, "not_recomputable": unmatched,
-            "max_abs_diff_snd": worst["snd"], "max_abs_diff_hse": worst["hse"], "max_abs_diff_matrix": worst["matrix"],
-            "max_abs_diff_snd_guessed": worst_guessed}
+    return {"messages": len(result.live), "compared": compared, "sample_count_mismatches": mismatched,
+            "not_recomputable": unmatched, "max_abs_diff_snd": worst["snd"], "max_abs_diff_hse": worst["hse"],
+            "max_abs_diff_matrix": worst["matrix"]}
 
 
 def finish(result: BagResult, config: Config) -> BagResult:
@@ -749,6 +787,7 @@ def write_live_csv(results: Sequence[BagResult], path: Path) -> bool:
 
 
 def summary_json(results: Sequence[BagResult], config: Config, figures: Sequence[str]) -> dict:
+    """The summary.json content: per bag its windows, matrix, counts and live comparison; the config; figures."""
     bags = []
     for r in results:
         rows = r.rows
@@ -765,7 +804,9 @@ def summary_json(results: Sequence[BagResult], config: Config, figures: Sequence
         })
     return _jsonable({"config": {"window": config.window, "stride": config.stride, "metric": config.metric,
                                  "hse_clustering": config.hse_clustering,
-                                 "max_pending_steps": config.max_pending_steps,
+                                 "max_pending_steps": config.max_pending_steps, "reset_jump": config.reset_jump,
+                                 "max_step_jump": config.max_step_jump, "action_dim": config.action_dim,
+                                 "max_entries": config.max_entries,
                                  "policies": [f"{a}={p}" for a, p in config.policies]},
                       "csv": "snd.csv", "figures": list(figures), "bags": bags})
 
@@ -822,18 +863,24 @@ def parse_policy_spec(spec: str) -> tuple[str, str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``analyze`` command line, its window options generated from the pipeline's settings."""
     p = argparse.ArgumentParser(
         prog="analyze", description="SND / HSE / behavioural distance matrices from rosbag2 recordings "
         "(rosbag2 directories with sqlite3 or mcap storage, or bare .mcap files).")
     p.add_argument("bags", nargs="+", metavar="BAG", help="rosbag2 directory or .mcap/.db3 file; several "
                    "bags are overlaid on one timeline")
     p.add_argument("--out", "-o", required=True, type=Path, metavar="DIR", help="output directory")
-    p.add_argument("--window", "-w", type=int, default=100, metavar="W", help="window length in observation "
-                   "steps (default 100)")
-    p.add_argument("--stride", "-s", type=int, default=10, metavar="S", help="steps between windows (default 10)")
-    p.add_argument("--metric", "-m", default="wasserstein", choices=SYMMETRIC_METRICS, help="behavioural distance")
-    p.add_argument("--hse-clustering", default="single", choices=HSE_CLUSTERINGS)
-    p.add_argument("--max-pending-steps", type=int, default=50, help="assembler horizon (as the monitor)")
+    short = {"window": ["-w"], "metric": ["-m"], "publish_every": ["-s", "--publish-every"]}
+    for setting in SETTINGS:  # the monitor's pipeline parameters, same defaults, ranges and choices
+        if not setting.offline:
+            continue
+        name = "stride" if setting.name == "publish_every" else setting.name
+        default = DEFAULT_STRIDE if name == "stride" else setting.default
+        kind = {"int": int, "double": float, "string": str}[setting.type]
+        extra = f" in [{setting.range[0]:g}, {setting.range[1]:g}]" if setting.range else ""
+        p.add_argument(f"--{name.replace('_', '-')}", *short.get(setting.name, []), dest=name, type=kind,
+                       default=default, choices=setting.choices, metavar=None if setting.choices else name.upper(),
+                       help=f"{setting.description} (monitor parameter {setting.name}{extra}; default {default})")
     p.add_argument("--policies", nargs="+", default=[], metavar="FILE", help="central mode: one policy per "
                    "agent (id=path or a file named after the agent), evaluated on the recorded Observations")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -841,10 +888,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``analyze``: returns 0, 1 when no bag was usable, 2 on bad options."""
     args = build_parser().parse_args(argv)
     try:
-        config = Config(window=args.window, stride=args.stride, metric=args.metric,
-                        hse_clustering=args.hse_clustering, max_pending_steps=args.max_pending_steps,
+        config = Config(**{("stride" if s.name == "publish_every" else s.name):
+                           getattr(args, "stride" if s.name == "publish_every" else s.name)
+                           for s in SETTINGS if s.offline},
                         policies=[parse_policy_spec(s) for s in args.policies])
         config.check()
     except ValueError as err:

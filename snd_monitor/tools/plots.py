@@ -29,6 +29,7 @@ def _x(result, row) -> float:
 
 
 def plot_snd_over_steps(results, path: Path) -> Path:
+    """Plot SND and HSE over steps, one line per bag, into ``path`` (PNG); returns ``path``."""
     plt = _plt()
     fig, (ax_snd, ax_hse) = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True, constrained_layout=True)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -69,6 +70,7 @@ def plot_snd_over_steps(results, path: Path) -> Path:
 
 
 def plot_distance_matrices(results, path: Path) -> Path:
+    """Plot each bag's final behavioural distance matrix as a heat map into ``path`` (PNG); returns ``path``."""
     plt = _plt()
     n = len(results)
     size = max(len(r.agent_ids) for r in results)
@@ -93,6 +95,7 @@ def plot_distance_matrices(results, path: Path) -> Path:
 
 
 def plot_contributions(results, path: Path) -> Path:
+    """Plot each agent's mean contribution to SND, one bar group per bag, into ``path`` (PNG); returns ``path``."""
     plt = _plt()
     agents: list[str] = []
     for r in results:

@@ -1,18 +1,18 @@
 """`reproduce`: the paper's two SND tables on the ``navigation`` scenario, and the differential-steering optimum.
 
-- Table "invariance in the number of equidistant agents" (paper \\label{tab:invariance}): n = 2..8 agents, each
-  with its own goal. Claim (paper Prop. \\label{prop:invariance}): SND stays flat in n while HSE grows.
-- Table "redundancy" (paper \\label{tab:redundancy}): two goal groups (first half of the team to goal 0, second
-  half to goal 1), n = 2, 4, 6, 8. Claim (paper Prop. \\label{prop:redundancy}, n_c = 2): SND falls as
+- Table "invariance in the number of equidistant agents" (paper tab:invariance): n = 2..8 agents, each
+  with its own goal. Claim (paper Prop. prop:invariance): SND stays flat in n while HSE grows.
+- Table "redundancy" (paper tab:redundancy): two goal groups (first half of the team to goal 0, second
+  half to goal 1), n = 2, 4, 6, 8. Claim (paper Prop. prop:redundancy, n_c = 2): SND falls as
   x n (n_c - 1) / (n_c (n - 1)) = x n / (2 (n - 1)) while HSE does not fall.
-- Differential steering (paper \\label{sec:control}): 4 rowers, optimal policies = two clusters of delta policies
+- Differential steering (paper sec:control): 4 rowers, optimal policies = two clusters of delta policies
   at -1 and +1, SND* = x n (n_c - 1)/(n_c (n - 1)) with x = 2, n_c = 2, n = 4, i.e. 4/3.
 
 The paper trains policies (300 iterations of MAPPO); we use the scenario's hand-written reference policies
 (``sim_bridge.policies``), so absolute values differ (see README); the *shapes* of the claims are what is checked.
 Distances are measured exactly as the paper defines them: every policy evaluated on every agent's observation
 at every step of the rollouts (paper Eq. for d(i,j) over B x N), W2 between diagonal Gaussians, SND = mean over
-unique pairs, HSE in bits (paper Eq. \\label{eq:hse}) with, by default, the clustering of the paper's own code
+unique pairs, HSE in bits (paper Eq. eq:hse) with, by default, the clustering of the paper's own code
 (``hse(..., clustering="reference")``, HetGPPO's greedy diametric clusters), since that code produced the tables.
 """
 
@@ -21,11 +21,13 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from snd_monitor.core.diversity import behavioral_distance_matrix, hse, snd
+from snd_monitor.tools import reproduce_learning
 
 # Paper values (mean, std over seeds), copied from snd_paper.tex tables tab:invariance and tab:redundancy.
 PAPER_INVARIANCE = {
@@ -94,7 +96,7 @@ def rowing_optimum(episodes: int, steps: int, seed: int = 0) -> float:
     from sim_bridge.policies import RowingPolicy
     from sim_bridge.rowing import Rowing
 
-    kw = {"n_agents": 4, "max_steps": steps}
+    kw: dict[str, Any] = {"n_agents": 4, "max_steps": steps}
     sides = Rowing(**kw).sides
     policies = [RowingPolicy(float(s), gain=1e6, std=0.0) for s in sides]
     return measure_team(policies, kw, seed, episodes, scenario="rowing")[1]
@@ -122,6 +124,7 @@ def check_shapes(inv: dict, red: dict) -> list[tuple[str, bool, str]]:
 
 
 def markdown(inv: dict, red: dict, rowing: float, checks, seeds: tuple[int, int], episodes: int, steps: int) -> str:
+    """The results as Markdown: invariance and redundancy tables (paper values in brackets), rowing, checks."""
     def row(name: str, table: dict, paper: dict, idx: int) -> str:
         cells = [f"{table[n][idx]:.2f} ± {table[n][idx + 1]:.2f} ({paper[n][idx // 2][0]:.2f} ± "
                  f"{paper[n][idx // 2][1]:.2f})" for n in sorted(table)]
@@ -142,6 +145,7 @@ def markdown(inv: dict, red: dict, rowing: float, checks, seeds: tuple[int, int]
 
 
 def figure(inv: dict, red: dict, path: Path) -> None:
+    """Plot the invariance and redundancy SND tables against the paper's values into ``path`` (PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -170,8 +174,10 @@ def figure(inv: dict, red: dict, path: Path) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``reproduce`` command line."""
     ap = argparse.ArgumentParser(prog="reproduce", description="Reproduce the SND paper's invariance and "
-                                 "redundancy tables and the differential-steering optimum.")
+                                 "redundancy tables and the differential-steering optimum. "
+                                 "`reproduce learning [--quick]`: the learning experiments (see its --help).")
     ap.add_argument("--out", type=Path, default=Path("reproduce_output"))
     ap.add_argument("--seeds-invariance", type=int, default=4, help="paper: 4")
     ap.add_argument("--seeds-redundancy", type=int, default=6, help="paper: 6")
@@ -184,6 +190,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``reproduce`` (``reproduce learning`` runs the learning experiments); returns the status."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["learning"]:
+        return reproduce_learning.main(argv[1:])
     args = build_parser().parse_args(argv)
     if args.quick:
         args.seeds_invariance = args.seeds_redundancy = 4

@@ -72,9 +72,12 @@ def write_team_bag(path: Path, storage: str = "mcap", n_agents: int = 3, steps: 
                    with_snd: bool = False, wind_at: int | None = None, window: int = 40, stride: int = 10,
                    nan_entry: tuple[str, str, int] | None = None, garbage_pe_at: int | None = None,
                    first_step: int = 0) -> dict:
-    """Write the bag; returns {'agents', 'samples' (list of (key, step, mean, std) float64 as published),
-    'snd' (list of dicts published on /snd)}. ``nan_entry`` = (policy, observed, step) gets NaN means;
-    ``garbage_pe_at`` = a step at which agent_0's topic also carries an undecodable message."""
+    """Write the bag.
+
+    Returns {'agents', 'samples' (list of (key, step, mean, std) float64 as published), 'snd' (list of dicts
+    published on /snd)}. ``nan_entry`` = (policy, observed, step) gets NaN means; ``garbage_pe_at`` = a step at
+    which agent_0's topic also carries an undecodable message.
+    """
     from snd_monitor.core.diversity import DiversityWindow
 
     agents = [f"agent_{i}" for i in range(n_agents)]

@@ -1,5 +1,8 @@
-"""Peer process for test_messages.py: `pub` publishes one message of every snd_msgs type (latched), `sub` receives
-them and prints each as JSON on one line. Values are float32-exact so a field-by-field comparison is exact."""
+"""Peer process for test_messages.py.
+
+`pub` publishes one message of every snd_msgs type (latched), `sub` receives them and prints each as JSON on one line.
+Values are float32-exact so a field-by-field comparison is exact.
+"""
 
 from __future__ import annotations
 

@@ -1,0 +1,596 @@
+"""Scaling benchmark: the cost of every stage against the team size n, up to 64 robots.
+
+Sections (each in its own process, each bounded in time; the whole file takes about 4-5 minutes):
+
+* ``stages``: the monitor's per-step work in-process at n = 4 ... 64 (one step = n PolicyEvaluation payloads of
+  n entries, as policy nodes publish them): decode (``cdr.EvaluationLayoutCache`` gathers), assemble
+  (``SampleAssembler.add_many``), window update (``DiversityWindow.add_many``, window 100 steps, steady state
+  with evictions), report (matrix, SND, contributions) and HSE; median ms per step, the exponent b of a
+  least-squares fit cost = a n^b, and the stage that dominates at 64.
+* ``batch``: ``PolicyBatch`` on k MLP checkpoints of one architecture (obs 132, hidden 64x64, A = 2) and k
+  observations: stacked pass vs k separate forward passes (same process, same inputs), k = 8, 32, 64.
+* ``monitor``: ingest and latency at n = 4, 8, 16, 32, 64 with bench_monitor's ladder (bare rclpy subscriber
+  vs the installed ``monitor``), the payloads serialised with ``policy_host.EvaluationEncoder`` and published
+  raw (building 64 x 64 message objects per step would make the driver the bottleneck). Goal: 64 robots at
+  50 Hz with p99 < 20 ms and >= 100 steps/s sustained.
+* ``host``: policy evaluations/s of one ``policy_host`` process hosting k = 8, 32, 64 navigation reference
+  policies (TorchScript) against k separate ``policy_node`` processes (k = 8 and 16 by default: every policy_node
+  imports torch, ~2-3 CPU s and ~250 MB each; SCALE_SEPARATE_MAX raises it), driven by a lockstep driver here
+  (n observations per step, the next step once all n actions are in); RSS per process from /proc.
+* ``bridge``: sim_bridge lockstep steps/s at n = 4, 16, 64 (bench_bridge's responder and probe).
+
+Results go to docs/img/scaling.png (the cost curves) and a final ``SUMMARY bench_scale`` line.
+Run: ``. scripts/env.sh && python bench/bench_scale.py`` (or some sections: ``python bench/bench_scale.py stages
+host``). The results are saved to bench_output/bench_scale.json; ``--plot FILE`` redraws the figure from them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+REPO = HERE.parent
+FIGURE = REPO / "docs" / "img" / "scaling.png"
+TEAMS = (4, 8, 16, 32, 64)
+HOST_K = (8, 32, 64)
+BRIDGE_N = (4, 16, 64)
+ACTION_DIM = 2
+WINDOW = 100
+SECTIONS = ("stages", "batch", "monitor", "host", "bridge")
+SECTION_TIMEOUT_S = {"stages": 120, "batch": 60, "monitor": 240, "host": 240, "bridge": 150}
+
+
+def fit_exponent(ns, costs) -> float:
+    """B of the least-squares fit log cost = log a + b log n."""
+    x, y = np.log(np.asarray(ns, float)), np.log(np.asarray(costs, float))
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def rss_mb(pid: int) -> float:
+    """Resident set size of a process (MB), from /proc/<pid>/status."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def team_payloads(encoder, ids: list[str], step: int, mean: np.ndarray, std: np.ndarray) -> list[bytes]:
+    """One step of n PolicyEvaluation payloads: policy j on every agent's observation of ``step``."""
+    return encoder.encode(ids, step, 0, ids, [step] * len(ids), mean, std)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# stages
+# ----------------------------------------------------------------------------------------------------------
+
+
+def section_stages() -> dict:
+    from snd_monitor.core.dense_join import dense_join
+    from snd_monitor.core.diversity import DiversityWindow, agent_contributions, hse, snd
+    from snd_monitor.core.sampling import SampleAssembler
+    from snd_monitor.io.cdr import EvaluationLayoutCache, decode_policy_evaluation_batch
+    from snd_monitor.nodes.policy_host import EvaluationEncoder
+
+    out = {"n": list(TEAMS), "stages": {}}
+    names = ("decode", "assemble", "window update", "report", "HSE")
+    per = {k: [] for k in names}
+    for n in TEAMS:
+        ids = [f"agent_{i}" for i in range(n)]
+        rng = np.random.default_rng(n)
+        mean = rng.normal(size=(n, n, ACTION_DIM)) + np.arange(n)[:, None, None] * 0.1
+        std = rng.uniform(0.1, 1.0, size=(n, n, ACTION_DIM))
+        encoder = EvaluationEncoder()
+        cache = EvaluationLayoutCache()
+        asm = SampleAssembler(ids, max_pending_steps=50, action_dim=ACTION_DIM)
+        window = DiversityWindow("wasserstein", max_age_steps=WINDOW)
+        steps = WINDOW + (150 if n <= 16 else 60)
+        times = {k: [] for k in names}
+        dense = []
+        for step in range(steps):
+            payloads = team_payloads(encoder, ids, step, mean, std)
+            t0 = time.perf_counter()
+            batches = []
+            for a, raw in zip(ids, payloads, strict=True):
+                got = cache.lookup(a, raw)
+                if got is None:
+                    b = decode_policy_evaluation_batch(raw)
+                    cache.learn(a, raw)
+                    got = (b.agent_id, b.observed, b.steps, b.mean, b.std)
+                batches.append(got)
+            t1 = time.perf_counter()
+            samples = []
+            for a, (_agent, observed, st, mu, sd) in zip(ids, batches, strict=True):
+                done, rejected = asm.add_many(a, observed, st, mu, sd)
+                if rejected:
+                    raise RuntimeError(f"n={n}: the assembler rejected {rejected[:3]}")
+                samples += done
+            t2 = time.perf_counter()
+            window.add_many([s.key for s in samples], np.stack([s.mean for s in samples]),
+                            np.stack([s.std for s in samples]), samples[0].agent_ids, [s.step for s in samples])
+            t3 = time.perf_counter()
+            matrix = window.matrix()
+            snd(matrix)
+            agent_contributions(matrix)
+            t4 = time.perf_counter()
+            hse(matrix, clustering="single")
+            t5 = time.perf_counter()
+            if len(samples) != n:
+                raise RuntimeError(f"n={n} step {step}: {len(samples)} samples completed, expected {n}")
+            t6 = time.perf_counter()  # the proposal: the same join vectorised (core/dense_join.py), same samples
+            joined = dense_join(ids, ids, [(a, *b[1:]) for a, b in zip(ids, batches, strict=True)])
+            dense.append(time.perf_counter() - t6)
+            if len(joined.steps) != n or joined.rest.size:
+                raise RuntimeError(f"n={n} step {step}: dense_join completed {len(joined.steps)} samples")
+            if step >= WINDOW:  # steady state: the window is full and evicts a step per step
+                for k, dt in zip(names, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
+                    times[k].append(dt)
+        row = []
+        for k in names:
+            ms = 1e3 * float(np.median(times[k]))
+            per[k].append(ms)
+            row.append(f"{k} {ms:.3f}")
+        total = sum(per[k][-1] for k in names)
+        dense_ms = 1e3 * float(np.median(dense[-(steps - WINDOW):]))
+        per.setdefault("assemble, dense_join (proposal)", []).append(dense_ms)
+        print(f"  n={n:2d}: ms per step: " + ", ".join(row) + f"; total {total:.2f} ms "
+              f"(-> {1e3 / total:.0f} steps/s on one core); dense_join instead of the assembler {dense_ms:.3f} ms",
+              flush=True)
+    for k in per:
+        out["stages"][k] = {"ms": per[k], "exponent": fit_exponent(TEAMS, per[k])}
+    at64 = {k: per[k][-1] for k in names}
+    out["dominant_64"] = max(at64, key=at64.get)
+    out["total_ms_64"] = sum(at64.values())
+    print("  fitted exponents (cost ~ n^b): " + ", ".join(f"{k} {out['stages'][k]['exponent']:.2f}" for k in per))
+    print(f"  at n=64 {out['dominant_64']} dominates ({at64[out['dominant_64']]:.2f} of {out['total_ms_64']:.2f} ms)")
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------
+# batch
+# ----------------------------------------------------------------------------------------------------------
+
+
+def section_batch(tmp: Path) -> dict:
+    import torch
+
+    from snd_monitor.core.policy import load_policy
+    from snd_monitor.core.policy_batch import PolicyBatch
+
+    torch.set_num_threads(1)
+    obs_dim, hidden = 132, (64, 64)
+    out = {"k": list(HOST_K), "stacked_ms": [], "separate_ms": [], "gain": []}
+    made = []
+    for j in range(max(HOST_K)):
+        gen = torch.Generator().manual_seed(j)
+        sizes = [obs_dim, *hidden, 2 * ACTION_DIM]
+        state = {}
+        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+            state[f"{2 * i}.weight"] = torch.randn(b, a, generator=gen) * 0.1
+            state[f"{2 * i}.bias"] = torch.randn(b, generator=gen) * 0.1
+        path = tmp / f"mlp_{j}.pt"
+        torch.save(state, path)
+        path.with_suffix(".json").write_text(json.dumps({"type": "mlp", "activation": "tanh"}))
+        made.append(load_policy(path))
+    for k in HOST_K:
+        policies = made[:k]
+        stacked, separate = PolicyBatch(policies), PolicyBatch(policies, stack=False)
+        obs = np.random.default_rng(k).normal(size=(k, obs_dim)).astype(np.float32)
+        res = {}
+        for name, fn in (("stacked", stacked), ("separate", separate)):
+            for _ in range(5):
+                fn(obs)
+            reps = max(10, int(200 / k))
+            t0 = time.perf_counter()
+            for _ in range(reps):
+                fn(obs)
+            res[name] = 1e3 * (time.perf_counter() - t0) / reps
+        m1, s1 = stacked(obs)
+        m2, s2 = separate(obs)
+        diff = float(max(np.abs(m1 - m2).max(), np.abs(s1 - s2).max()))
+        out["stacked_ms"].append(res["stacked"])
+        out["separate_ms"].append(res["separate"])
+        out["gain"].append(res["separate"] / res["stacked"])
+        print(f"  k={k:2d} MLP policies on {k} observations: stacked {res['stacked']:.2f} ms, separate "
+              f"{res['separate']:.2f} ms -> gain x{res['separate'] / res['stacked']:.1f}; "
+              f"{k * k / res['stacked'] * 1e3:,.0f} evaluations/s stacked (max |diff| {diff:.1e})", flush=True)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------
+# monitor (bench_monitor's ladder and monitor process, raw payloads)
+# ----------------------------------------------------------------------------------------------------------
+
+
+def section_monitor() -> dict:
+    import bench_monitor as bm
+
+    from snd_monitor.nodes.policy_host import EvaluationEncoder
+
+    bm.LEVEL_S, bm.LATENCY_S, bm.DRAIN_S, bm.BISECT, bm.MAX_RATE = 1.0, 3.0, 0.7, 1, 1600
+
+    class RawBench(bm.Bench):
+        """bench_monitor.Bench publishing pre-serialised payloads (numpy encoder) instead of message objects."""
+
+        def make_team(self, n: int):
+            from snd_msgs.msg import PolicyEvaluation
+
+            for p in self.pubs:
+                self.node.destroy_publisher(p)
+            self.ids = [f"bench_a{i}" for i in range(n)]
+            self.pubs = [self.node.create_publisher(PolicyEvaluation, f"/{a}/policy_evaluation", self.qos)
+                         for a in self.ids]
+            rng = np.random.default_rng(n)
+            self.mean = rng.normal(size=(n, n, ACTION_DIM)) + np.arange(n)[:, None, None]
+            self.std = rng.uniform(0.1, 1.0, size=(n, n, ACTION_DIM))
+            self.encoder = EvaluationEncoder()
+
+        def prepare_step(self, step: int) -> None:
+            self.payloads = team_payloads(self.encoder, self.ids, step, self.mean, self.std)  # off the clock
+
+        def publish_step(self, step: int) -> None:
+            for raw, pub in zip(self.payloads, self.pubs, strict=True):
+                pub.publish(raw)
+
+    bench = RawBench()
+    rows = []
+    try:
+        for n in TEAMS:
+            r = bm.bench_team(bench, n, lambda s: print(s, flush=True))
+            lat = r["latency"]
+            p50 = float(np.percentile(lat, 50) * 1e3) if lat is not None and lat.size else float("nan")
+            p99 = float(np.percentile(lat, 99) * 1e3) if lat is not None and lat.size else float("nan")
+            b, m = bm.best(r["bare"]), bm.best(r["monitor"])
+            rows.append({"n": n, "bare": b, "monitor": m, "p50": p50, "p99": p99})
+            print(f"  n={n:2d}: max sustained steps/s monitor {m:.0f} vs bare {b:.0f} (ratio "
+                  f"{m / b if b else float('nan'):.2f}); at 50 Hz p50 {p50:.2f} ms p99 {p99:.2f} ms", flush=True)
+    finally:
+        bench.close()
+    return {"rows": rows}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# host vs separate policy_node processes
+# ----------------------------------------------------------------------------------------------------------
+
+
+class LockstepDriver:
+    """Publishes n observations per step and starts the next step when all n actions of it are in."""
+
+    def __init__(self, n: int, obs_dim: int):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from snd_msgs.msg import Action, Observation
+
+        from snd_monitor.nodes.ros_util import float32_array, stream_qos
+
+        self.node = rclpy.create_node(f"scale_driver_{n}")
+        self.exe = SingleThreadedExecutor()
+        self.exe.add_node(self.node)
+        self.n = n
+        self.ids = [f"agent_{i}" for i in range(n)]
+        self.pubs = [self.node.create_publisher(Observation, f"/{a}/observation", stream_qos()) for a in self.ids]
+        self.got: dict[int, int] = {}
+        self.subs = [self.node.create_subscription(Action, f"/{a}/action", self._on_action, stream_qos())
+                     for a in self.ids]
+        rng = np.random.default_rng(0)
+        self.msgs = []
+        for a in self.ids:
+            msg = Observation()
+            msg.agent_id = a
+            msg.data = float32_array(rng.uniform(-1, 1, size=obs_dim))
+            self.msgs.append(msg)
+        self.step = 0
+
+    def _on_action(self, msg) -> None:
+        self.got[msg.step] = self.got.get(msg.step, 0) + 1
+
+    def wait_matched(self, subscribers: int, timeout: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if all(p.get_subscription_count() >= subscribers for p in self.pubs) and \
+                    all(s.get_publisher_count() >= 1 for s in self.subs):
+                return
+            self.exe.spin_once(timeout_sec=0.05)
+        raise RuntimeError(f"policies did not match within {timeout} s")
+
+    def run(self, seconds: float, step_timeout: float = 5.0) -> float:
+        """Lockstep for ``seconds``; returns steps/s."""
+        t0 = time.perf_counter()
+        done = 0
+        while time.perf_counter() - t0 < seconds:
+            s = self.step
+            for msg, pub in zip(self.msgs, self.pubs, strict=True):
+                msg.step = s
+                pub.publish(msg)
+            deadline = time.perf_counter() + step_timeout
+            while self.got.get(s, 0) < self.n:
+                if time.perf_counter() > deadline:
+                    raise RuntimeError(f"step {s}: {self.got.get(s, 0)}/{self.n} actions after {step_timeout} s")
+                self.exe.spin_once(timeout_sec=0.01)
+            self.got.pop(s, None)
+            self.step += 1
+            done += 1
+        return done / (time.perf_counter() - t0)
+
+    def close(self) -> None:
+        self.exe.remove_node(self.node)
+        self.node.destroy_node()
+
+
+def graph_size(node) -> dict:
+    """ROS graph as one node sees it: nodes, topic publishers and subscribers (what discovery carries)."""
+    topics = node.get_topic_names_and_types()
+    pubs = sum(len(node.get_publishers_info_by_topic(t)) for t, _ in topics)
+    subs = sum(len(node.get_subscriptions_info_by_topic(t)) for t, _ in topics)
+    return {"nodes": len(node.get_node_names()), "publishers": pubs, "subscriptions": subs, "topics": len(topics)}
+
+
+def _start(args: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([str(a) for a in args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+
+
+def _stop_all(procs: list[subprocess.Popen]) -> None:
+    import signal
+
+    for p in procs:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGINT)
+    for p in procs:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(5)
+
+
+def section_host(tmp: Path) -> dict:
+    import rclpy
+
+    from sim_bridge.policies import export_reference_policies
+    from snd_monitor.nodes.ros_util import package_executable
+
+    separate_max = int(os.environ.get("SCALE_SEPARATE_MAX", "16"))
+    measure_s = 4.0
+    rclpy.init()
+    rows = []
+    try:
+        for k in sorted(set(HOST_K) | {k for k in (8, 16) if k <= separate_max}):
+            obs_dim = 4 + 2 * k
+            pol_dir = tmp / f"nav_{k}"
+            export_reference_policies("navigation", "heterogeneous", pol_dir, n_agents=k)
+            team = "[" + ",".join(f"agent_{i}" for i in range(k)) + "]"
+            modes = ["host"] + (["separate"] if k <= separate_max else [])
+            for mode in modes:
+                driver = LockstepDriver(k, obs_dim)
+                if mode == "host":
+                    procs = [_start([package_executable("policy_host"), "--ros-args", "-p", f"agents:={team}",
+                                     "-p", f"policy_dir:={pol_dir}", "-p", "action_mode:=mean"])]
+                else:
+                    procs = [_start([package_executable("policy_node"), "--ros-args", "-r", f"__ns:=/agent_{i}",
+                                     "-p", f"policy:={pol_dir / f'agent_{i}.pt'}", "-p", f"team:={team}",
+                                     "-p", "action_mode:=mean"]) for i in range(k)]
+                t_start = time.perf_counter()
+                try:
+                    driver.wait_matched(1 if mode == "host" else k, timeout=120)
+                    startup = time.perf_counter() - t_start
+                    driver.run(1.0)  # warm-up (TorchScript profiling runs)
+                    rate = driver.run(measure_s)
+                    rss = [rss_mb(p.pid) for p in procs]
+                    graph = graph_size(driver.node)
+                finally:
+                    _stop_all(procs)
+                    driver.close()
+                evals = rate * k * k
+                row = {"k": k, "mode": mode, "steps_per_s": rate, "evaluations_per_s": evals,
+                       "rss_mb_per_process": float(np.mean(rss)), "rss_mb_total": float(np.sum(rss)),
+                       "startup_s": startup, "processes": len(procs), "graph": graph}
+                rows.append(row)
+                print(f"  k={k:2d} {mode:8s}: {rate:6.1f} lockstep steps/s = {evals:9,.0f} policy evaluations/s; "
+                      f"{len(procs)} process(es), RSS {row['rss_mb_per_process']:.0f} MB each, "
+                      f"{row['rss_mb_total']:.0f} MB total; up in {startup:.1f} s; graph {graph['nodes']} nodes, "
+                      f"{graph['publishers']} publishers, {graph['subscriptions']} subscriptions", flush=True)
+        skipped = [k for k in HOST_K if k > separate_max]
+        if skipped:
+            per = np.mean([r["rss_mb_per_process"] for r in rows if r["mode"] == "separate"] or [float("nan")])
+            print(f"  separate policy_node processes not started for k = {skipped} (time budget: SCALE_SEPARATE_MAX="
+                  f"{separate_max}); at {per:.0f} MB each they would need "
+                  + ", ".join(f"{k * per / 1024:.1f} GB for k={k}" for k in skipped), flush=True)
+    finally:
+        rclpy.try_shutdown()
+    return {"rows": rows}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# bridge
+# ----------------------------------------------------------------------------------------------------------
+
+
+def section_bridge() -> dict:
+    import bench_bridge as bb
+
+    bb.MEASURE_S = 3.0
+    rows = []
+    for n in BRIDGE_N:
+        headless = bb.headless_steps_per_s(n, seconds=1.0)
+        lock = bb.lockstep_steps_per_s(n)
+        rows.append({"n": n, "headless": headless, "lockstep": lock})
+        print(f"  n={n:2d}: sim_bridge lockstep {lock:6.1f} steps/s (headless scenario {headless:7.1f} steps/s)",
+              flush=True)
+    return {"rows": rows}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# figure, summary
+# ----------------------------------------------------------------------------------------------------------
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullLocator
+
+    def positive(values):
+        return [v if v and v > 0 and np.isfinite(v) else np.nan for v in values]
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    ax = axes[0]
+    st = results.get("stages")
+    if st:
+        ns = st["n"]
+        for name, d in st["stages"].items():
+            ax.loglog(ns, d["ms"], "x:" if "proposal" in name else "o-", label=f"{name} (n^{d['exponent']:.2f})")
+        total = np.sum([d["ms"] for k, d in st["stages"].items() if "proposal" not in k], axis=0)
+        ax.loglog(ns, total, "k--", label="total")
+        ax.axhline(20.0, color="grey", lw=0.8, ls=":")
+        ax.set_xticks(ns, [str(n) for n in ns])
+        ax.set_xlabel("robots n")
+        ax.set_ylabel("ms per step (monitor, one core)")
+        ax.set_title("monitor stages per step")
+        ax.legend(fontsize=8)
+    ax = axes[1]
+    mon = results.get("monitor")
+    if mon and mon["rows"]:
+        ns = [r["n"] for r in mon["rows"]]
+        ax.loglog(ns, positive([r["p50"] for r in mon["rows"]]), "o-", label="p50 latency at 50 Hz")
+        ax.loglog(ns, positive([r["p99"] for r in mon["rows"]]), "s-", label="p99 latency at 50 Hz")
+        ax.axhline(20.0, color="grey", lw=0.8, ls=":", label="p99 goal 20 ms")
+        ax.set_ylabel("ms")
+        ax.set_xlabel("robots n")
+        ax.set_xticks(ns, [str(n) for n in ns])
+        ax2 = ax.twinx()
+        ax2.loglog(ns, positive([r["monitor"] for r in mon["rows"]]), "^-", color="C3",
+                   label="monitor max steps/s (none: not even 50)")
+        ax2.loglog(ns, positive([r["bare"] for r in mon["rows"]]), "v--", color="C7", label="bare rclpy max steps/s")
+        ax2.xaxis.set_minor_locator(NullLocator())
+        ax2.set_xticks(ns, [str(n) for n in ns])
+        ax2.axhline(100.0, color="C3", lw=0.8, ls=":")
+        ax2.set_ylabel("sustained steps/s")
+        h1, l1 = ax.get_legend_handles_labels()
+        h2, l2 = ax2.get_legend_handles_labels()
+        ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="upper left")
+        ax.set_title("live monitor over DDS")
+    ax = axes[2]
+    host = results.get("host")
+    if host and host["rows"]:
+        for mode, marker in (("host", "o-"), ("separate", "s--")):
+            rows = [r for r in host["rows"] if r["mode"] == mode]
+            if rows:
+                ax.loglog([r["k"] for r in rows], [r["evaluations_per_s"] for r in rows], marker,
+                          label=f"{'one policy_host' if mode == 'host' else 'k policy_node processes'}")
+        ax.set_xlabel("policies k (= robots)")
+        ax.set_ylabel("policy evaluations/s (lockstep)")
+        ks = sorted({r["k"] for r in host["rows"]})
+        ax.set_xticks(ks, [str(k) for k in ks])
+        ax.set_title("multi-policy host vs separate processes")
+        ax.legend(fontsize=8)
+    for ax in axes:
+        ax.xaxis.set_minor_locator(NullLocator())
+    load = results.get("load")
+    if load:
+        fig.suptitle(f"bench_scale, {os.cpu_count()} cores, load average {load:.1f} while measuring", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_section(name: str) -> dict | None:
+    """Run one section in a child process (clean rclpy state, bounded time); stream its output."""
+    proc = subprocess.Popen([sys.executable, __file__, "--section", name], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    result = None
+    deadline = time.monotonic() + SECTION_TIMEOUT_S[name]
+    try:
+        for line in proc.stdout:
+            if line.startswith("RESULT "):
+                result = json.loads(line[7:])
+            else:
+                print(line, end="", flush=True)
+            if time.monotonic() > deadline:
+                print(f"  section {name} exceeded {SECTION_TIMEOUT_S[name]} s: stopped", flush=True)
+                proc.kill()
+                break
+    finally:
+        proc.wait()
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if "ROS_DOMAIN_ID" not in os.environ:
+        os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 101)  # 1..101 (ephemeral ports above)
+    if argv[:1] == ["--section"]:
+        import tempfile
+
+        name = argv[1]
+        with tempfile.TemporaryDirectory(prefix=f"bench_scale_{name}_") as tmp:
+            fn = {"stages": section_stages, "batch": lambda: section_batch(Path(tmp)), "monitor": section_monitor,
+                  "host": lambda: section_host(Path(tmp)), "bridge": section_bridge}[name]
+            result = fn()
+        print("RESULT " + json.dumps(result), flush=True)
+        return 0
+    chosen = [s for s in argv if s in SECTIONS] or list(SECTIONS)
+    t0 = time.monotonic()
+    print(f"bench_scale: n = {TEAMS}, ROS_DOMAIN_ID {os.environ['ROS_DOMAIN_ID']}, {os.cpu_count()} cores", flush=True)
+    if argv[:1] == ["--plot"]:  # redraw the figure from a saved result file
+        results = json.loads(Path(argv[1]).read_text())
+        plot(results, FIGURE)
+        print(f"figure: {FIGURE}")
+        return 0
+    results = {}
+    loads = []
+    for name in chosen:
+        t = time.monotonic()
+        loads.append(os.getloadavg()[0])
+        print(f"--- {name} (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)", flush=True)
+        results[name] = run_section(name)
+        print(f"    ({time.monotonic() - t:.0f} s; load average now {os.getloadavg()[0]:.1f})", flush=True)
+    results["load"] = float(np.mean(loads))
+    saved = REPO / "bench_output" / "bench_scale.json"
+    saved.parent.mkdir(exist_ok=True)
+    saved.write_text(json.dumps(results))
+    if len(chosen) == len(SECTIONS):
+        plot(results, FIGURE)
+        print(f"figure: {FIGURE} (results in {saved}; redraw with --plot {saved})")
+    parts = []
+    st = results.get("stages")
+    if st:
+        parts.append(f"monitor work at n=64 {st['total_ms_64']:.1f} ms/step, {st['dominant_64']} dominates "
+                     f"(exponent {st['stages'][st['dominant_64']]['exponent']:.2f})")
+    mon = results.get("monitor")
+    if mon and mon["rows"] and mon["rows"][-1]["n"] == 64:
+        r = mon["rows"][-1]
+        ok = r["p99"] < 20 and r["monitor"] >= 100
+        parts.append(f"n=64 live: {r['monitor']:.0f} steps/s sustained, p99 {r['p99']:.1f} ms at 50 Hz "
+                     f"(goal p99<20ms & >=100 steps/s {'met' if ok else 'NOT met'})")
+    host = results.get("host")
+    if host and host["rows"]:
+        h64 = [r for r in host["rows"] if r["mode"] == "host" and r["k"] == 64]
+        if h64:
+            parts.append(f"policy_host k=64 {h64[0]['evaluations_per_s']:,.0f} evaluations/s in "
+                         f"{h64[0]['rss_mb_total']:.0f} MB")
+    bat = results.get("batch")
+    if bat:
+        parts.append(f"stacked MLP gain x{bat['gain'][-1]:.1f} at k={bat['k'][-1]}")
+    br = results.get("bridge")
+    if br and br["rows"]:
+        parts.append("sim_bridge lockstep " + ", ".join(f"n={r['n']}: {r['lockstep']:.0f}" for r in br["rows"])
+                     + " steps/s")
+    print(f"SUMMARY bench_scale: {'; '.join(parts)}; {time.monotonic() - t0:.0f} s", flush=True)
+    return 0 if all(results.get(s) is not None for s in chosen) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,533 @@
+"""The monitor's data path as one pure object, run live by the monitor node and replayed offline by ``analyze``.
+
+Data flow: decoded PolicyEvaluation messages -> :meth:`DiversityPipeline.admit` (whole-message checks) ->
+:class:`~snd_monitor.core.sampling.SampleAssembler` (exact (observed_agent_id, step) join) -> complete samples
+wait until their step is *settled* -> committed into a :class:`~snd_monitor.core.diversity.DiversityWindow` in
+step order -> :class:`DiversityReport` (SND, HSE, matrix, contributions) on the report schedule.
+
+Settled steps (what makes every live report replayable): DDS delivers each (policy, observed agent) stream in
+order, so once every stream of the team has reported a step >= s and no sample at a step <= s is pending, no
+entry for a step <= s can arrive any more. The *frontier* F is the largest such s (streams lagging more than
+``max_pending_steps`` behind the newest step, whose entries would be stale, are left out). Samples are committed
+when their step is <= F, in step order, so the window content at any moment is a function of the recorded
+data: every complete sample with step in [report.first_step, report.last_step] over report.agent_ids.
+
+Team changes (a policy dropped after ``agent_timeout`` or back with an accepted evaluation) and resets start a
+new window: every sample in a window has rows for exactly the window's agents. Samples completed but not yet
+committed are cut to the new team (a drop) or re-opened to wait for the returning policy (a rejoin). A sample
+that completes for a step already committed (possible only when a stream is not in step order) is still
+committed (counted in ``late``); one older than the current window's start is discarded (``late``).
+
+Report schedule (pure): a report is due when the committed step has advanced by ``publish_every`` since the last
+report (the first committed step is due). The live node adds wall-clock policies (``max_report_rate``,
+``publish_rate``); whatever they decide, a report is the window's state, and that state is determined by its
+(first_step, last_step, agent_ids), which the report carries.
+
+:data:`SETTINGS` is the single table of these options (defaults, ranges, choices, meaning): the monitor declares
+its ROS parameters from it and ``analyze`` builds its command-line options from it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+import numpy as np
+
+from snd_monitor.core.diversity import (
+    HSE_CLUSTERINGS,
+    SYMMETRIC_METRICS,
+    DiversityWindow,
+    agent_contributions,
+    hse,
+    snd,
+)
+from snd_monitor.core.sampling import REASONS, Rejected, Sample, SampleAssembler
+
+__all__ = ["ALL_REASONS", "MESSAGE_REASONS", "SETTINGS", "DiversityPipeline", "DiversityReport", "PipelineConfig",
+           "Replay", "Setting", "agent_of_topic", "bounded", "check_setting", "report_of", "rows_for"]
+
+#: Whole-message rejection reasons (counted once per entry of the message, like the assembler's reasons).
+MESSAGE_REASONS = ("malformed", "too_large")
+
+#: Longest log line / rejection detail the pipeline produces (characters).
+MAX_DETAIL_CHARS = 300
+
+
+def agent_of_topic(topic: str) -> str:
+    """The robot id of a /<id>/policy_evaluation topic ("" for another name), as the monitor names it."""
+    suffix = "/policy_evaluation"
+    return topic[1:-len(suffix)] if topic.startswith("/") and topic.endswith(suffix) else ""
+
+
+def bounded(text: str, limit: int = MAX_DETAIL_CHARS) -> str:
+    """``text`` cut to ``limit`` characters (with a marker), for log lines of bounded length."""
+    return text if len(text) <= limit else f"{text[:limit - 20]}... [{len(text)} chars]"
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One pipeline option: the monitor's ROS parameter and ``analyze``'s ``--option`` are made from it.
+
+    Attributes:
+        name: parameter name (``--name-with-dashes`` on the command line).
+        type: "int", "double" or "string".
+        default: default value.
+        description: meaning and units.
+        range: inclusive (low, high) for numbers.
+        choices: allowed strings.
+        runtime: the live monitor applies a change while running (``ros2 param set``); else read-only.
+        offline: also an ``analyze`` option (wall-clock settings are live only).
+    """
+
+    name: str
+    type: str
+    default: Any
+    description: str
+    range: tuple[float, float] | None = None
+    choices: tuple[str, ...] | None = None
+    runtime: bool = False
+    offline: bool = True
+
+
+SETTINGS: tuple[Setting, ...] = (
+    Setting("window", "int", 100, "number of most recent observation steps in the window", (1, 100_000),
+            runtime=True),
+    Setting("metric", "string", "wasserstein", "distance between two policies' Gaussians",
+            choices=SYMMETRIC_METRICS, runtime=True),
+    Setting("hse_clustering", "string", "single", "HSE clustering rule", choices=HSE_CLUSTERINGS, runtime=True),
+    Setting("publish_every", "int", 1, "report once a further k observation steps are committed", (1, 100_000),
+            runtime=True),
+    Setting("max_pending_steps", "int", 50, "steps behind the newest step an incomplete sample may wait before it "
+            "expires", (1, 100_000)),
+    Setting("reset_jump", "int", 5, "a (policy, observed agent) stream stepping back by more than this many steps "
+            "is a simulation reset", (0, 1_000_000_000)),
+    Setting("max_step_jump", "int", 50, "an entry more than this many steps ahead of the newest step is an "
+            "outlier (rejected future_step) unless a second policy confirms the jump", (1, 1_000_000_000)),
+    Setting("action_dim", "int", 0, "team action dimension; 0 = set by the first accepted evaluation", (0, 4096)),
+    Setting("max_entries", "int", 4096, "largest PolicyEvaluation accepted (distributions per message); a larger "
+            "one is rejected whole (too_large) before it is decoded", (1, 1_000_000), runtime=True),
+    Setting("publish_rate", "double", 0.0, "Hz; > 0: report on a timer at this rate instead of every k steps",
+            (0.0, 1000.0), runtime=True, offline=False),
+    Setting("max_report_rate", "double", 200.0, "Hz; cap on step-triggered reports (a burst gives one); 0 = none",
+            (0.0, 10_000.0), runtime=True, offline=False),
+)
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Pipeline options of the monitor and the offline analyser.
+
+    Defaults, ranges and meaning are in :data:`SETTINGS` (one place). Steps are observation steps, rates in Hz.
+    """
+
+    window: int = 100
+    metric: str = "wasserstein"
+    hse_clustering: str = "single"
+    publish_every: int = 1
+    max_pending_steps: int = 50
+    reset_jump: int = 5
+    max_step_jump: int = 50
+    action_dim: int = 0
+    max_entries: int = 4096
+    publish_rate: float = 0.0
+    max_report_rate: float = 200.0
+
+    def __post_init__(self):
+        reason = self.problem()
+        if reason:
+            raise ValueError(reason)
+
+    def problem(self) -> str | None:
+        """Why this configuration is invalid (type, range, choice), or None."""
+        for s in SETTINGS:
+            value = getattr(self, s.name)
+            reason = check_setting(s, value)
+            if reason:
+                return reason
+        return None
+
+    def with_changes(self, **changes: Any) -> PipelineConfig:
+        """A copy with ``changes`` applied (ValueError naming the first bad one)."""
+        return replace(self, **changes)
+
+    def as_dict(self) -> dict[str, Any]:
+        """The options as a plain dict, field name -> value."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+_BY_NAME = {s.name: s for s in SETTINGS}  # PipelineConfig's fields and defaults equal SETTINGS (tested)
+
+
+def check_setting(s: Setting, value: Any) -> str | None:
+    """Why ``value`` is not allowed for setting ``s``, or None."""
+    if s.type == "int" and (isinstance(value, bool) or not isinstance(value, (int, np.integer))):
+        return f"{s.name} must be an int, got {value!r}"
+    if s.type == "double" and (isinstance(value, bool) or not isinstance(value, (int, float, np.floating))):
+        return f"{s.name} must be a number, got {value!r}"
+    if s.type == "string" and not isinstance(value, str):
+        return f"{s.name} must be a string, got {value!r}"
+    if s.choices is not None and value not in s.choices:
+        return f"{s.name} must be one of {', '.join(s.choices)}, got {value!r}"
+    if s.range is not None:
+        lo, hi = s.range
+        if not (math.isfinite(value) and lo <= value <= hi):
+            return f"{s.name} must be in [{lo:g}, {hi:g}], got {value!r}"
+    return None
+
+
+@dataclass(frozen=True)
+class DiversityReport:
+    """One SND report over the window (the content of a /snd message).
+
+    Attributes:
+        first_step, last_step: smallest / largest observation step of the window's samples.
+        snd: System Neural Diversity of ``matrix`` (paper Eq. SND), action units.
+        hse: Hierarchic Social Entropy of ``matrix`` (paper Eq. eq:hse), bits x action units.
+        matrix: behavioural distance matrix [n, n] over ``agent_ids`` (paper Eq. d(i,j)).
+        contributions: per-agent share [n] (row sums / total).
+        agent_ids: row order.
+        samples: complete samples in the window.
+        window_steps, metric, hse_clustering: the configuration it was made with.
+        episode: reset count of the assembler when made.
+    """
+
+    first_step: int
+    last_step: int
+    snd: float
+    hse: float
+    matrix: np.ndarray
+    contributions: np.ndarray
+    agent_ids: tuple[str, ...]
+    samples: int
+    window_steps: int
+    metric: str
+    hse_clustering: str
+    episode: int = 0
+
+
+def report_of(window: DiversityWindow, config: PipelineConfig, episode: int = 0) -> DiversityReport | None:
+    """The report of ``window`` (None when it holds no sample)."""
+    if not len(window) or not window.agent_ids:
+        return None
+    first_step, last_step = window.first_step, window.last_step
+    assert first_step is not None and last_step is not None  # the window holds a sample
+    matrix = window.matrix()
+    ids = tuple(window.agent_ids)
+    if len(ids) >= 2 and not np.isnan(matrix).any():
+        value, entropy, contrib = snd(matrix), hse(matrix, clustering=config.hse_clustering), \
+            np.asarray(agent_contributions(matrix), dtype=np.float64)
+    elif len(ids) >= 2:
+        value, entropy, contrib = snd(matrix), math.nan, np.full(len(ids), math.nan)
+    else:
+        value, entropy, contrib = 0.0, 0.0, np.zeros(len(ids))
+    return DiversityReport(int(first_step), int(last_step), float(value), float(entropy), matrix,
+                           contrib, ids, len(window), config.window, config.metric, config.hse_clustering, episode)
+
+
+def _step_of(sample: Sample) -> int:
+    return sample.step
+
+
+def rows_for(sample: Sample, agent_ids: Sequence[str]) -> Sample | None:
+    """``sample`` restricted to ``agent_ids`` (in that order); None when it lacks one of them."""
+    if sample.agent_ids == tuple(agent_ids):
+        return sample
+    pos = {a: i for i, a in enumerate(sample.agent_ids)}
+    try:
+        rows = [pos[a] for a in agent_ids]
+    except KeyError:
+        return None
+    return Sample(sample.key, sample.step, tuple(agent_ids), sample.mean[rows], sample.std[rows], sample.episode)
+
+
+class DiversityPipeline:
+    """Evaluations + membership in, :class:`DiversityReport` out (see the module docstring).
+
+    Args:
+        config: the options.
+        team: policy ids whose evaluations complete a sample (row order).
+        observable: further valid observed agent ids (agents whose policy is silent); default none.
+    """
+
+    def __init__(self, config: PipelineConfig | None = None, team: Sequence[str] = (),
+                 observable: Iterable[str] = ()):
+        self.config = config or PipelineConfig()
+        c = self.config
+        self.assembler = SampleAssembler(max_pending_steps=c.max_pending_steps, action_dim=c.action_dim or None,
+                                         reset_jump=c.reset_jump, max_step_jump=c.max_step_jump)
+        self.window = DiversityWindow(c.metric, max_age_steps=c.window)
+        self.rejections: Counter[str] = Counter()  # whole-message rejections (per entry); assembler's are its own
+        self.late = 0  # samples completed for an already committed step
+        self.discarded_by_team_change = 0
+        self.team_changes = 0
+        self.committed_step: int | None = None  # the largest step committed to the current window
+        self._window_start: int | None = None  # committed_step when the current window started
+        self._ready: list[Sample] = []  # complete, not yet committed (any order)
+        self._episode = 0
+        self._last_report_step: int | None = None
+        self.dirty = False  # committed samples or the team changed since the last report
+        self.set_team(team, observable)
+
+    # -- configuration --------------------------------------------------------------------------------------
+
+    def reconfigure(self, **changes: Any) -> None:
+        """Apply runtime changes (window, metric, hse_clustering, publish_every, max_entries, rates).
+
+        A new ``window`` or ``metric`` starts a new window: the next reports cover the steps committed from
+        then on (so each report is over one configuration, and replayable). ValueError for a bad value or a
+        read-only option; nothing changes then.
+        """
+        for name in changes:
+            s = _BY_NAME.get(name)
+            if s is None or not s.runtime:
+                raise ValueError(f"{name} cannot change while the pipeline runs")
+        new = self.config.with_changes(**changes)
+        restart = new.window != self.config.window or new.metric != self.config.metric
+        self.config = new
+        if restart:
+            self._restart_window()
+        self.dirty = True
+
+    # -- membership -----------------------------------------------------------------------------------------
+
+    @property
+    def team(self) -> tuple[str, ...]:
+        """The active policies' ids, in the assembler's order."""
+        return self.assembler.team
+
+    def set_team(self, team: Sequence[str], observable: Iterable[str] = ()) -> None:
+        """Set the active policies (a drop or a rejoin): a new window starts (see the module docstring)."""
+        old = set(self.assembler.team)
+        completed = self.assembler.set_team(team, observable=observable)
+        new = tuple(self.assembler.team)
+        if set(new) == old:
+            self._ready += completed
+            return
+        self.team_changes += 1
+        joined = set(new) - old
+        keep: list[Sample] = []
+        reopen: list[Sample] = []
+        for s in self._ready + completed:
+            cut = rows_for(s, [a for a in new if a in s.agent_ids])
+            if cut is None or not cut.agent_ids:
+                self.discarded_by_team_change += 1
+                continue
+            if joined:
+                reopen.append(cut)
+            else:
+                keep.append(cut)
+        if reopen:
+            self.assembler.reopen(reopen)
+        self._ready = keep
+        self._restart_window()
+
+    def _restart_window(self) -> None:
+        self.window = DiversityWindow(self.config.metric, max_age_steps=self.config.window)
+        self._window_start = self.committed_step
+        self._last_report_step = None
+        self.dirty = True
+
+    # -- evaluations ----------------------------------------------------------------------------------------
+
+    def admit(self, topic_agent: str, agent_id: str, entries: int) -> tuple[str, str] | None:
+        """Whole-message checks (the same live and offline): (reason, detail) or None to accept.
+
+        ``topic_agent``: the robot whose /<id>/policy_evaluation topic carried the message; ``agent_id``: the
+        message's own field; ``entries``: its number of distributions.
+        """
+        if agent_id != topic_agent:
+            return "malformed", bounded(f"message on /{topic_agent}/policy_evaluation says agent_id {agent_id!r}")
+        if entries > self.config.max_entries:
+            return "too_large", f"{entries} distributions (max_entries {self.config.max_entries})"
+        return None
+
+    def reject_message(self, reason: str, entries: int) -> None:
+        """Count a whole-message rejection (once per entry, at least once)."""
+        self.rejections[reason] += max(1, entries)
+
+    def add_evaluation(self, policy_id: str, observed: Sequence[str], steps: Sequence[int], mean,
+                       std) -> tuple[int, Counter]:
+        """One accepted-as-a-whole message: its entries joined (rules of SampleAssembler.add_many).
+
+        mean, std: [m, A]. Returns (accepted entries, rejections by reason for this message).
+        """
+        episode = self.assembler.episode
+        samples, rejected = self.assembler.add_many(policy_id, observed, steps, mean, std)
+        reasons = Counter(r.reason for r in rejected) if rejected else Counter()
+        if self.assembler.episode != episode:
+            self._new_episode()
+        if samples:
+            self._ready += samples
+        return len(steps) - len(rejected), reasons
+
+    def add_entries(self, policy_id: str, entries) -> tuple[int, Counter]:
+        """Ragged entries [(observed, step, mean[A], std[A])]: one by one (each bad one its own reason)."""
+        accepted = 0
+        reasons: Counter[str] = Counter()
+        for observed, step, mean, std in entries:
+            episode = self.assembler.episode
+            try:
+                samples = self.assembler.add(policy_id, observed, step, mean, std)
+            except Rejected as err:
+                reasons[err.reason] += 1
+                continue
+            if self.assembler.episode != episode:
+                self._new_episode()
+            accepted += 1
+            self._ready += samples
+        return accepted, reasons
+
+    def _new_episode(self) -> None:
+        self._episode = self.assembler.episode
+        self._ready = [s for s in self._ready if s.episode == self._episode]
+        self.committed_step = None
+        self._restart_window()
+
+    # -- commit and reports ---------------------------------------------------------------------------------
+
+    def frontier(self) -> int | None:
+        """The largest settled step (module docstring), or None when nothing is settled yet."""
+        return self.assembler.settled_step()
+
+    def commit(self) -> bool:
+        """Move the ready samples with step <= the frontier into the window, in step order.
+
+        Returns:
+            True when a report is due by the schedule (``publish_every``).
+        """
+        if not self._ready:
+            return False
+        settled = self.frontier()
+        if settled is None:
+            return False
+        ready = self._ready
+        if max(s.step for s in ready) <= settled:  # the usual case: everything waiting is settled
+            take, self._ready = ready, []
+        else:
+            take = [s for s in ready if s.step <= settled]
+            if not take:
+                return False
+            self._ready = [s for s in ready if s.step > settled]
+        take.sort(key=_step_of)
+        start = self._window_start
+        if start is not None and take[0].step <= start:
+            old = [s for s in take if s.step <= start]
+            self.late += len(old)
+            take = take[len(old):]
+        committed = self.committed_step
+        if committed is not None and take and take[0].step <= committed:
+            self.late += sum(1 for s in take if s.step <= committed)
+        self._add_run(take)
+        if take:
+            top = take[-1].step
+            if self.committed_step is None or top > self.committed_step:
+                self.committed_step = top
+            self.dirty = True
+        return self.due()
+
+    def _add_run(self, samples: list[Sample]) -> None:
+        """window.add_many per run of samples with the same agents."""
+        i = 0
+        while i < len(samples):
+            ids = samples[i].agent_ids
+            j = i + 1
+            while j < len(samples) and samples[j].agent_ids == ids:
+                j += 1
+            run = samples[i:j]
+            self.window.add_many([s.key for s in run], np.stack([s.mean for s in run]),
+                                 np.stack([s.std for s in run]), ids, [s.step for s in run])
+            i = j
+
+    def due(self) -> bool:
+        """A step-triggered report is due (the committed step moved ``publish_every`` past the last report)."""
+        if self.committed_step is None or not len(self.window):
+            return False
+        last = self._last_report_step
+        return last is None or self.committed_step >= last + self.config.publish_every
+
+    def report(self) -> DiversityReport | None:
+        """The window's report now (None when empty); marks it as reported for the schedule."""
+        rep = report_of(self.window, self.config, self._episode)
+        if rep is None:
+            return None
+        if self._last_report_step is None or rep.last_step > self._last_report_step:
+            self._last_report_step = rep.last_step
+        self.dirty = False
+        return rep
+
+    def counts(self) -> dict[str, int]:
+        """Counters for /diagnostics and summary.json."""
+        a = self.assembler
+        return {"complete_samples": a.completed, "expired_samples": a.expired, "pending_samples": a.pending,
+                "waiting_samples": len(self._ready), "resets": a.resets, "episode": a.episode,
+                "discarded_by_reset": a.discarded_by_reset, "late_samples": self.late,
+                "discarded_by_team_change": self.discarded_by_team_change, "team_changes": self.team_changes}
+
+    def rejection_counts(self) -> Counter:
+        """Every rejection by reason: the assembler's and the whole-message ones."""
+        total = Counter(self.assembler.rejections)
+        total.update(self.rejections)
+        return total
+
+
+#: Every rejection reason the pipeline counts (diagnostics list them all, zeros included).
+ALL_REASONS = tuple(dict.fromkeys((*REASONS, *MESSAGE_REASONS)))
+
+
+class Replay:
+    """Offline recomputation of live reports from recorded entries (no timing involved).
+
+    ``add`` the entries the monitor's rules accepted, in bag order (the first entry of a policy on a key wins,
+    as live: a second one is a duplicate); :meth:`recompute` gives a live report's values from the samples with
+    step in [first_step, last_step] of its episode that have rows for every one of its agents, which is exactly
+    the live window's content (module docstring).
+    """
+
+    def __init__(self) -> None:
+        self.rows: dict[tuple[int, str, int], dict[str, tuple[Any, Any]]] = {}  # (episode, observed, step) -> rows
+        self._index: dict[int, tuple[np.ndarray, list]] | None = None
+
+    def add(self, episode: int, policy: str, observed: str, step: int, mean, std) -> None:
+        """One accepted entry (mean, std: [A])."""
+        self.rows.setdefault((int(episode), observed, int(step)), {}).setdefault(policy, (mean, std))
+        self._index = None
+
+    def add_sample(self, sample: Sample) -> None:
+        """Every row of a complete sample."""
+        for row, pid in enumerate(sample.agent_ids):
+            self.add(sample.episode, pid, sample.key[0], sample.step, sample.mean[row], sample.std[row])
+
+    def _keys(self, episode: int) -> tuple[np.ndarray, list]:
+        if self._index is None:
+            by_episode: dict[int, list] = {}
+            for key in self.rows:
+                by_episode.setdefault(key[0], []).append(key)
+            self._index = {}
+            for ep, keys in by_episode.items():
+                keys.sort(key=lambda k: (k[2], k[1]))
+                self._index[ep] = (np.fromiter((k[2] for k in keys), dtype=np.int64, count=len(keys)), keys)
+        return self._index.get(episode, (np.zeros(0, dtype=np.int64), []))
+
+    def recompute(self, episode: int, first_step: int, last_step: int, agent_ids: Sequence[str],
+                  config: PipelineConfig) -> DiversityReport | None:
+        """Recompute a live report from the stored rows.
+
+        Uses the samples of ``episode`` with step in [first_step, last_step] (observation steps, inclusive)
+        that have a row for each of ``agent_ids``; None when there is none.
+        """
+        steps, keys = self._keys(int(episode))
+        lo = int(np.searchsorted(steps, first_step, "left"))
+        hi = int(np.searchsorted(steps, last_step, "right"))
+        ids = tuple(agent_ids)
+        picked = [k for k in keys[lo:hi] if all(a in self.rows[k] for a in ids)]
+        if not picked or not ids:
+            return None
+        mean = np.asarray([[self.rows[k][a][0] for a in ids] for k in picked], dtype=np.float64)
+        std = np.asarray([[self.rows[k][a][1] for a in ids] for k in picked], dtype=np.float64)
+        window = DiversityWindow(config.metric)
+        window.add_many([k[1:] for k in picked], mean, std, ids, [k[2] for k in picked])
+        return report_of(window, config, episode)

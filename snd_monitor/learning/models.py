@@ -1,0 +1,270 @@
+"""Actor and critic networks for the four team models, and their export to the policy contract (pure torch).
+
+Every actor maps observations [..., n, d] (slot i = agent i's observation) to a diagonal Gaussian
+``(loc, scale)`` [..., n, A] in action units; actions are sampled from it unsquashed and the env clips them to
+the box. The network's loc output is tanh-mapped into the action box (DiCo's ``process_shared``, note §4.2), so
+two policies that both saturate the box cannot drift apart in loc (and in SND) without acting differently.
+Scale = half-width of the box x biased_softplus_1.0(raw), floored at 1e-4 (for a [-1, 1] box BenchMARL's
+default mapping, README "Exporting a policy"; scaled so an untrained std is never wider than the box).
+
+* ``het``: one MLP per agent, d -> 2A.
+* ``hom``: one shared MLP, d -> 2A (SND exactly 0: every agent computes the same function).
+* ``hom_index``: one shared MLP on [obs, one-hot(agent index)], d + n -> 2A.
+* ``dico``: DiCo (paper sec:control; note §4.1-4.2): a shared MLP d -> 2A whose loc is tanh-squashed into the
+  action box, plus per-agent MLPs h_i: d -> A; loc_i = loc_shared + r h_i, scale_i = scale_shared, with one
+  scalar r per team (``DiCoScaling``).
+
+``evaluate_all`` gives every agent's policy on every agent's observation (the paper's B x N set, note §1.4):
+mean/std [..., k, i, A] = policy i on observation slot k. ``export_agent`` builds agent i's TorchScript module
+``forward(obs [B, d]) -> (loc [B, A], scale [B, A])`` with integer attributes ``obs_dim``/``action_dim``.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from snd_monitor.core import diversity
+
+MODELS = ("het", "hom", "hom_index", "dico")
+CONSTRAINTS = ("eq", "ge", "le")
+SCALE_LB = 1e-4
+#: biased_softplus_1.0: softplus(x + b) with b = log(e^1 - 1), so f(0) = 1 (TorchRL/BenchMARL mapping).
+SCALE_BIAS = math.log(math.expm1(1.0))
+#: SND estimates below this are treated as "no estimate" (r = 1) instead of dividing by ~0 (note §4.2 has no
+#: guard and would give r = inf).
+MIN_ESTIMATE = 1e-9
+
+
+def mlp(in_dim: int, out_dim: int, hidden: list[int]) -> nn.Sequential:
+    """Plain tanh MLP ``in_dim -> hidden... -> out_dim`` (no activation after the last layer)."""
+    layers: list[nn.Module] = []
+    dims = [in_dim, *hidden]
+    for a, b in zip(dims[:-1], dims[1:], strict=True):
+        layers += [nn.Linear(a, b), nn.Tanh()]
+    layers.append(nn.Linear(dims[-1], out_dim))
+    return nn.Sequential(*layers)
+
+
+def scale_map(raw: torch.Tensor, half_width: float = 1.0) -> torch.Tensor:
+    """Raw scale parameter -> std (action units): half_width * biased_softplus_1.0(raw), floored at 1e-4.
+
+    half_width = half the action box, so an untrained policy's std is the box's half width (1 for a [-1, 1]
+    box, where this is BenchMARL's mapping exactly; 0.5 for wind_flocking's [-0.5, 0.5] box).
+    """
+    return (half_width * nn.functional.softplus(raw + SCALE_BIAS)).clamp_min(SCALE_LB)
+
+
+class DiCoScaling(nn.Module):
+    """DiCo's team scaling ratio r and its SND estimate (note §4.2-4.3), as buffers (saved with the weights).
+
+    The estimate is an exponential moving average of the SND of the unscaled per-agent outputs h_i on a batch
+    of every agent's observations: est <- (1 - tau) est + tau SND_batch (the first batch sets it). r follows
+    the constraint: eq r = SND_des / est (the published method); ge r = max(1, SND_des / est) (the per-agent
+    part is only ever scaled up, so SND >= SND_des); le r = min(1, SND_des / est) (only scaled down, SND <=
+    SND_des). SND_des = 0 gives r = 0 (homogeneous). With no estimate yet r = 1.
+    """
+
+    def __init__(self, snd_des: float, constraint: str = "eq", tau: float = 0.01):
+        super().__init__()
+        if constraint not in CONSTRAINTS:
+            raise ValueError(f"constraint must be one of {CONSTRAINTS}, got {constraint!r}")
+        if not (snd_des >= 0 and math.isfinite(snd_des)):
+            raise ValueError(f"snd_des must be a finite value >= 0, got {snd_des}")
+        if not 0 < tau <= 1:
+            raise ValueError(f"tau must be in (0, 1], got {tau}")
+        self.snd_des, self.constraint, self.tau = float(snd_des), constraint, float(tau)
+        self.estimate: torch.Tensor
+        self.ratio: torch.Tensor
+        self.register_buffer("estimate", torch.tensor(float("nan"), dtype=torch.float64))
+        self.register_buffer("ratio", torch.tensor(1.0, dtype=torch.float64))
+
+    def update(self, snd_batch: float) -> None:
+        """Advance the EMA with one batch SND of the unscaled h_i and recompute r."""
+        est = float(self.estimate)
+        est = snd_batch if math.isnan(est) else (1.0 - self.tau) * est + self.tau * snd_batch
+        self.estimate.fill_(est)
+        self.ratio.fill_(self.ratio_for(est))
+
+    def ratio_for(self, est: float) -> float:
+        """The scaling ratio r for an SND estimate ``est`` under this constraint (class docstring)."""
+        if self.snd_des == 0.0:
+            return 0.0
+        if math.isnan(est) or est < MIN_ESTIMATE:
+            return 1.0
+        r = self.snd_des / est
+        if self.constraint == "ge":
+            return max(1.0, r)
+        if self.constraint == "le":
+            return min(1.0, r)
+        return r
+
+
+class TeamActor(nn.Module):
+    """Actor of one team model; ``forward(obs [..., n, d]) -> (loc, scale)`` [..., n, A].
+
+    Args:
+        model: one of MODELS.
+        n_agents, obs_dim, action_dim: team size and dimensions.
+        hidden: hidden layer widths of every MLP.
+        action_low, action_high: the action box (DiCo squashes its shared loc into it).
+        snd_des, constraint, tau: DiCo's settings (``dico`` only).
+    """
+
+    def __init__(self, model: str, n_agents: int, obs_dim: int, action_dim: int, hidden: list[int],
+                 action_low: float = -1.0, action_high: float = 1.0, snd_des: float | None = None,
+                 constraint: str = "eq", tau: float = 0.01):
+        super().__init__()
+        if model not in MODELS:
+            raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+        self.model, self.n, self.d, self.a = model, n_agents, obs_dim, action_dim
+        self.low, self.high = float(action_low), float(action_high)
+        in_dim = obs_dim + (n_agents if model == "hom_index" else 0)
+        n_own = n_agents if model in ("het", "dico") else 0
+        # shared: None for het; scaling: None but for dico. Typed Any: each method reads them on its model's branch.
+        self.shared: Any = mlp(in_dim, 2 * action_dim, hidden) if model != "het" else None
+        own_out = action_dim if model == "dico" else 2 * action_dim
+        self.own = nn.ModuleList([mlp(obs_dim, own_out, hidden) for _ in range(n_own)])
+        self.scaling: Any = DiCoScaling(snd_des if snd_des is not None else 0.0, constraint, tau) \
+            if model == "dico" else None
+        self.eye: torch.Tensor
+        self.register_buffer("eye", torch.eye(n_agents))
+
+    # -------------------------------------------------------------------------------------------- pieces
+    def _split(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """[..., 2A] network output -> (loc squashed into the box, scale)."""
+        return self._squash(out[..., : self.a]), scale_map(out[..., self.a:], (self.high - self.low) / 2.0)
+
+    def _squash(self, loc: torch.Tensor) -> torch.Tensor:
+        half, mid = (self.high - self.low) / 2.0, (self.high + self.low) / 2.0
+        return torch.tanh(loc) * half + mid
+
+    def deviations(self, obs: torch.Tensor) -> torch.Tensor:
+        """DiCo's unscaled h_i on every observation slot: [..., k, i, A] = h_i(obs slot k)."""
+        return torch.stack([net(obs) for net in self.own], dim=-2)
+
+    def agent_on(self, i: int, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Agent i's Gaussian on observations [..., d] (any slot): (loc, scale) [..., A]."""
+        if self.model == "het":
+            return self._split(self.own[i](obs))
+        if self.model == "hom":
+            return self._split(self.shared(obs))
+        if self.model == "hom_index":
+            onehot = self.eye[i].expand(*obs.shape[:-1], self.n)
+            return self._split(self.shared(torch.cat([obs, onehot], dim=-1)))
+        loc, scale = self._split(self.shared(obs))
+        return loc + self.scaling.ratio.to(obs.dtype) * self.own[i](obs), scale
+
+    # ----------------------------------------------------------------------------------------- team calls
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Team forward: obs [..., n, d], slot i = agent i's observation -> (loc, scale) [..., n, A]."""
+        if self.model == "hom":
+            return self._split(self.shared(obs))
+        if self.model == "hom_index":
+            onehot = self.eye.expand(*obs.shape[:-1], self.n)
+            return self._split(self.shared(torch.cat([obs, onehot], dim=-1)))
+        if self.model == "het":
+            outs = [self.own[i](obs[..., i, :]) for i in range(self.n)]
+            return self._split(torch.stack(outs, dim=-2))
+        loc, scale = self._split(self.shared(obs))
+        h = torch.stack([self.own[i](obs[..., i, :]) for i in range(self.n)], dim=-2)
+        return loc + self.scaling.ratio.to(obs.dtype) * h, scale
+
+    @torch.no_grad()
+    def evaluate_all(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every policy on every observation slot: obs [..., n, d] -> mean, std [..., k, i, A]."""
+        pairs = [self.agent_on(i, obs) for i in range(self.n)]
+        return torch.stack([p[0] for p in pairs], dim=-2), torch.stack([p[1] for p in pairs], dim=-2)
+
+    @torch.no_grad()
+    def update_estimate(self, obs: torch.Tensor) -> float:
+        """DiCo: advance the SND estimate with the batch ``obs`` [..., n, d]; returns the batch SND of h.
+
+        SND of h = mean over observations x slots x pairs of ||h_i(o_k) - h_j(o_k)||_2 (note §4.3), computed by
+        ``diversity.behavioral_distance_matrix(metric="mean_l2")`` on the B x N set.
+        """
+        h = self.deviations(obs).reshape(-1, self.n, self.a).double().numpy()
+        value = diversity.snd(diversity.behavioral_distance_matrix(h, np.zeros_like(h), metric="mean_l2"))
+        self.scaling.update(value)
+        return value
+
+
+def team_snd(actor: TeamActor, obs: torch.Tensor, metric: str = "wasserstein") -> tuple[float, np.ndarray]:
+    """SND and distance matrix of the team on observations [..., n, d] (the B x N set; each agent's own std).
+
+    Returns (snd, D [n, n]), via ``snd_monitor.core.diversity`` (paper Eq. d(i,j) and Eq. SND).
+    """
+    mean_t, std_t = actor.evaluate_all(obs)
+    mean = mean_t.reshape(-1, actor.n, actor.a).double().numpy()
+    std = std_t.reshape(-1, actor.n, actor.a).double().numpy()
+    dist = diversity.behavioral_distance_matrix(mean, std, metric=metric)
+    return diversity.snd(dist), dist
+
+
+class CentralCritic(nn.Module):
+    """MAPPO critic: all n observations concatenated -> one value per agent; [..., n, d] -> [..., n, 1]."""
+
+    def __init__(self, n_agents: int, obs_dim: int, hidden: list[int]):
+        super().__init__()
+        self.n = n_agents
+        self.net = mlp(n_agents * obs_dim, n_agents, hidden)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Observations [..., n, d] -> values [..., n, 1]."""
+        return self.net(obs.flatten(-2)).unsqueeze(-1)
+
+
+# ------------------------------------------------------------------------------------------------- export
+class ExportedPolicy(nn.Module):
+    """Agent i's stand-alone policy in the policy contract: obs [B, d] -> (loc [B, A], scale [B, A]).
+
+    out = net([obs, index]) (index = the one-hot of hom_index, empty otherwise) gives [raw loc, raw scale];
+    loc = tanh(raw loc) mapped into [low, high], plus ratio * dev(obs) with ``use_dev`` (DiCo). Tensor math only
+    (TorchScript-able).
+    """
+
+    def __init__(self, net: nn.Module, obs_dim: int, action_dim: int, index: torch.Tensor, dev: nn.Module,
+                 use_dev: bool, ratio: float, low: float, high: float):
+        super().__init__()
+        self.net, self.dev = net, dev
+        self.obs_dim, self.action_dim = int(obs_dim), int(action_dim)
+        self.use_dev, self.ratio, self.low, self.high = bool(use_dev), float(ratio), float(low), float(high)
+        self.scale_bias, self.scale_lb = SCALE_BIAS, SCALE_LB
+        # (no `self.index: torch.Tensor` annotation: TorchScript refuses it; mypy is told on the lines that read it)
+        self.register_buffer("index", index.clone().float())
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Observations [B, d] -> (loc [B, A], scale [B, A])."""
+        x = obs
+        if self.index.numel() > 0:  # type: ignore[operator]
+            x = torch.cat([obs, self.index.expand(obs.shape[0], self.index.shape[0])], dim=-1)  # type: ignore
+        out = self.net(x)
+        half, mid = (self.high - self.low) / 2.0, (self.high + self.low) / 2.0
+        loc = torch.tanh(out[:, : self.action_dim]) * half + mid
+        raw = out[:, self.action_dim:] + self.scale_bias
+        scale = (half * torch.nn.functional.softplus(raw)).clamp_min(self.scale_lb)
+        if self.use_dev:
+            loc = loc + self.ratio * self.dev(obs)
+        return loc, scale
+
+
+def export_agent(actor: TeamActor, i: int) -> torch.jit.ScriptModule:
+    """Agent i's policy as a scripted ``ExportedPolicy`` (weights copied, eval mode)."""
+    index = torch.zeros(0)
+    dev: nn.Module
+    if actor.model == "het":
+        net, dev, use_dev = copy.deepcopy(actor.own[i]), nn.Identity(), False
+    else:
+        net, dev, use_dev = copy.deepcopy(actor.shared), nn.Identity(), False
+        if actor.model == "hom_index":
+            index = actor.eye[i]
+        if actor.model == "dico":
+            dev, use_dev = copy.deepcopy(actor.own[i]), True
+    ratio = float(actor.scaling.ratio) if actor.scaling is not None else 1.0
+    module = ExportedPolicy(net, actor.d, actor.a, index, dev, use_dev, ratio, actor.low, actor.high).eval()
+    return torch.jit.script(module)

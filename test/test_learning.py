@@ -1,0 +1,341 @@
+"""snd_monitor.learning: real PPO training runs (tiny budgets) on real pymunk worlds, exports, SND, DiCo, CLI.
+
+Budgets: 20-step episodes, 2 worlds, 40 frames per iteration, 8-unit networks; every run is a real ClipPPOLoss
+update on real rollouts.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+import torch
+from rclpy.node import Node
+from ros_helpers import Proc, executable, require_workspace
+from snd_msgs.msg import SystemDiversity
+from std_msgs.msg import Float64
+from torchrl.envs.utils import check_env_specs
+
+from sim_bridge import SCENARIOS
+from snd_monitor.core.policy import load_policy
+from snd_monitor.learning import train as train_cli
+from snd_monitor.learning.env import SimBatchEnv
+from snd_monitor.learning.models import TeamActor, team_snd
+from snd_monitor.learning.ppo import TIMING_COLUMNS, TrainConfig, Trainer, episode_stats
+
+TINY = ["--frames-per-batch", "40", "--num-envs", "2", "--minibatch-size", "20", "--sgd-epochs", "1",
+        "--hidden", "8,8"]
+OUTPUTS = ["metrics.csv", "config.json", "checkpoint.pt", "snd_over_training.png", "reward_over_training.png"]
+
+
+def tiny_args(scenario: str, model: str, out: Path, iterations: int = 2, extra: tuple[str, ...] = ()) -> list[str]:
+    args = ["--scenario", scenario, "--scenario-args", "{max_steps: 20}", "--model", model,
+            "--frames", str(40 * iterations), "--out", str(out), "--no-progress", *TINY, *extra]
+    if model == "dico" and "--snd-des" not in extra:
+        args += ["--snd-des", "0.5"]
+    return args
+
+
+def run_main(args: list[str]) -> int:
+    return train_cli.main(args)
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    with open(path / "metrics.csv", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def without_timing(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
+
+
+def trainer_from(out: Path) -> Trainer:
+    """Rebuild the trainer of a finished run from config.json + checkpoint.pt (weights only)."""
+    cfg = json.loads((out / "config.json").read_text())
+    fields = TrainConfig.__dataclass_fields__
+    config = TrainConfig(**{k: v for k, v in cfg.items() if k in fields})
+    config.schedule = [tuple(e) for e in config.schedule]
+    trainer = Trainer(config)
+    trainer.load_state_dict(torch.load(out / "checkpoint.pt", weights_only=True))
+    return trainer
+
+
+# ------------------------------------------------------------------------------------------------ the env
+def test_batched_env_passes_torchrl_spec_check_and_is_seeded():
+    env = SimBatchEnv("navigation", {"max_steps": 10}, num_envs=3, seed=4)
+    check_env_specs(env)
+    env.set_seed(11)
+    torch.manual_seed(0)
+    a = env.rollout(25, break_when_any_done=False)
+    env.set_seed(11)
+    torch.manual_seed(0)
+    b = env.rollout(25, break_when_any_done=False)
+    assert torch.equal(a["next", "agents", "observation"], b["next", "agents", "observation"])
+    assert int(a["next", "done"].sum()) == 3 * 2  # 10-step episodes, auto-reset by step_and_maybe_reset
+
+
+def test_episode_stats_counts_only_finished_episodes():
+    reward = np.array([[1.0, 2.0, 3.0, 4.0], [1.0, 1.0, 1.0, 1.0]])
+    done = np.array([[False, True, False, False], [False, False, False, True]])
+    success = np.array([[False, True, False, False], [False, False, False, False]])
+    returns, succ = episode_stats(reward, done, success)
+    assert returns == [3.0, 4.0] and succ == [True, False]  # world 0's last 2 steps are unfinished
+
+
+# ---------------------------------------------------------------------------------------- every output
+@pytest.mark.parametrize("scenario", sorted(SCENARIOS))
+def test_every_model_trains_on_every_scenario_and_writes_every_output(tmp_path, scenario):
+    for model in ("het", "hom", "hom_index", "dico"):
+        out = tmp_path / model
+        assert run_main(tiny_args(scenario, model, out)) == 0
+        for name in OUTPUTS:
+            assert (out / name).is_file(), f"{scenario}/{model}: {name} missing"
+        rows = read_rows(out)
+        assert [int(r["iteration"]) for r in rows] == [0, 1]
+        assert [int(r["frames"]) for r in rows] == [40, 80]
+        for r in rows:
+            assert np.isfinite(float(r["snd"])) and float(r["wall_s"]) > 0
+            assert (r["snd_des"] == "0.5") == (model == "dico") and (r["scaling_ratio"] != "") == (model == "dico")
+        cfg = json.loads((out / "config.json").read_text())
+        assert cfg["model"] == model and cfg["versions"]["torchrl"] == "0.15.0"
+        ids = cfg["agent_ids"]
+        assert sorted(p.name for p in (out / "policies").iterdir()) == sorted(f"{a}.pt" for a in ids)
+        if model == "hom":
+            assert {r["snd"] for r in rows} == {"0.0"}  # one shared function: every distance is exactly 0
+
+
+@pytest.mark.parametrize("model", ["het", "hom", "hom_index", "dico"])
+def test_exported_policy_equals_training_actor(tmp_path, model):
+    out = tmp_path / model
+    assert run_main(tiny_args("navigation", model, out)) == 0
+    trainer = trainer_from(out)
+    obs = torch.randn(64, trainer.obs_dim) * 2
+    for i, agent in enumerate(trainer.env.agent_ids):
+        policy = load_policy(out / "policies" / f"{agent}.pt")
+        mean, std = policy(obs.numpy())
+        with torch.no_grad():
+            loc, scale = trainer.actor.agent_on(i, obs)
+        np.testing.assert_allclose(mean, loc.double().numpy(), atol=1e-6, rtol=0)
+        np.testing.assert_allclose(std, scale.double().numpy(), atol=1e-6, rtol=0)
+    # and the team forward (slot i = agent i) equals agent_on(i, .) used by SND and the export
+    team_obs = torch.randn(16, trainer.n_agents, trainer.obs_dim)
+    with torch.no_grad():
+        loc, scale = trainer.actor(team_obs)
+        for i in range(trainer.n_agents):
+            li, si = trainer.actor.agent_on(i, team_obs[:, i])
+            torch.testing.assert_close(loc[:, i], li, atol=1e-6, rtol=0)
+            torch.testing.assert_close(scale[:, i], si, atol=1e-6, rtol=0)
+
+
+# --------------------------------------------------------------------------------------------- DiCo
+def _independent_snd(actor: TeamActor, obs: torch.Tensor) -> float:
+    """Mean over observations, slots and pairs of the W2 between diagonal Gaussians, written out directly."""
+    total, count = 0.0, 0
+    with torch.no_grad():
+        outs = [actor.agent_on(i, obs) for i in range(actor.n)]  # each [B, n(slot), A]
+    for i in range(actor.n):
+        for j in range(i + 1, actor.n):
+            dmu = (outs[i][0] - outs[j][0]).double()
+            dsd = (outs[i][1] - outs[j][1]).double()
+            total += float(torch.sqrt((dmu ** 2).sum(-1) + (dsd ** 2).sum(-1)).mean())
+            count += 1
+    return total / count
+
+
+def test_dico_eq_tau_1_gives_snd_des_on_the_estimation_batch():
+    torch.manual_seed(3)
+    actor = TeamActor("dico", 4, 5, 1, [16, 16], snd_des=1.333, constraint="eq", tau=1.0)
+    obs = torch.randn(200, 4, 5)
+    actor.update_estimate(obs)
+    value, dist = team_snd(actor, obs)
+    assert abs(value - 1.333) < 1e-6
+    assert abs(_independent_snd(actor, obs) - 1.333) < 1e-6
+    assert float(actor.scaling.ratio) != 1.0  # it had to rescale
+
+
+@pytest.mark.parametrize("constraint", ["ge", "le"])
+def test_dico_inequalities_keep_snd_on_their_side(constraint):
+    torch.manual_seed(5)
+    obs = torch.randn(200, 4, 5)
+    base = TeamActor("dico", 4, 5, 1, [16, 16], snd_des=1.0, tau=1.0)
+    base.update_estimate(obs)
+    snd_h = float(base.scaling.estimate)  # SND of the unscaled deviations
+    for des in (0.5 * snd_h, 2.0 * snd_h):
+        actor = TeamActor("dico", 4, 5, 1, [16, 16], snd_des=des, constraint=constraint, tau=1.0)
+        actor.load_state_dict(base.state_dict())
+        actor.scaling.snd_des = des
+        actor.update_estimate(obs)
+        value, _ = team_snd(actor, obs)
+        if constraint == "ge":
+            assert value >= des - 1e-6
+            assert abs(value - max(des, snd_h)) < 1e-6  # grows to SND_des, never shrinks
+        else:
+            assert value <= des + 1e-6
+            assert abs(value - min(des, snd_h)) < 1e-6  # shrinks to SND_des, never grows
+
+
+def test_dico_training_run_with_tau_1_logs_its_estimate(tmp_path):
+    out = tmp_path / "d"
+    assert run_main(tiny_args("rowing", "dico", out, 3, ("--snd-des", "1.333", "--tau", "1"))) == 0
+    rows = read_rows(out)
+    trainer = trainer_from(out)
+    # the ratio logged for iteration 2 is the one the last minibatch of iteration 1 set: SND_des / estimate
+    assert abs(float(rows[2]["scaling_ratio"]) * float(rows[1]["snd_estimate"]) - 1.333) < 1e-9
+    assert abs(float(trainer.actor.scaling.ratio) * float(trainer.actor.scaling.estimate) - 1.333) < 1e-9
+
+
+# -------------------------------------------------------------------------------- schedule and resume
+def test_schedule_changes_the_scenario_at_the_named_iteration():
+    config = TrainConfig(scenario="wind_flocking", model="het", scenario_args={"max_steps": 20},
+                         frames_per_batch=40, num_envs=2, minibatch_size=20, sgd_epochs=1, hidden=[8, 8],
+                         schedule=[(0, "wind", 0.0), (2, "wind", 1.5)])
+    trainer = Trainer(config)
+    seen = []
+    for _ in range(4):
+        trainer.iterate()
+        seen.append({w.wind for w in trainer.env.worlds})
+    assert seen == [{0.0}, {0.0}, {1.5}, {1.5}]
+
+
+def test_resume_equals_uninterrupted_and_same_seed_is_identical(tmp_path):
+    full, again, part = tmp_path / "full", tmp_path / "again", tmp_path / "part"
+    assert run_main(tiny_args("rowing", "dico", full, 4)) == 0
+    assert run_main(tiny_args("rowing", "dico", again, 4)) == 0
+    assert run_main(tiny_args("rowing", "dico", part, 2)) == 0
+    assert len(read_rows(part)) == 2
+    assert run_main(tiny_args("rowing", "dico", part, 4, ("--resume",))) == 0
+    assert without_timing(read_rows(full)) == without_timing(read_rows(again))
+    assert without_timing(read_rows(part)) == without_timing(read_rows(full))
+    a = torch.load(full / "checkpoint.pt", weights_only=True)
+    b = torch.load(part / "checkpoint.pt", weights_only=True)
+    for key in a["actor"]:
+        assert torch.equal(a["actor"][key], b["actor"][key]), key
+    assert torch.equal(a["torch_rng"], b["torch_rng"])
+
+
+# ------------------------------------------------------------------------------------------- bad input
+BAD_INPUTS = [
+    (["--scenario", "nope", "--model", "het"], "unknown scenario 'nope'"),
+    (["--scenario", "rowing", "--model", "mixed"], "unknown model 'mixed'"),
+    (["--scenario", "rowing", "--model", "het", "--scenario-args", "{n_rowers: 4}"], "n_rowers"),
+    (["--scenario", "rowing", "--model", "het", "--scenario-args", "[1, 2]"], "must be a mapping"),
+    (["--scenario", "rowing", "--model", "dico"], "needs --snd-des"),
+    (["--scenario", "rowing", "--model", "dico", "--snd-des", "-1"], "--snd-des must be a finite value >= 0"),
+    (["--scenario", "rowing", "--model", "het", "--snd-constraint", "ge"], "--snd-constraint applies to"),
+    (["--scenario", "rowing", "--model", "dico", "--snd-des", "1", "--snd-constraint", "gt"],
+     "--snd-constraint must be one of"),
+    (["--scenario", "wind_flocking", "--model", "het", "--schedule", "0:wind"], "is not ITER:KEY=VALUE"),
+    (["--scenario", "wind_flocking", "--model", "het", "--schedule", "x:wind=1"], "is not ITER:KEY=VALUE"),
+    (["--scenario", "wind_flocking", "--model", "het", "--schedule", "3:gust=1"], "cannot change live"),
+    (["--scenario", "wind_flocking", "--model", "het", "--schedule", "3:wind=-1"], "wind must be"),
+    (["--scenario", "rowing", "--model", "het", "--frames", "0"], "--frames must be >= 1"),
+    (["--model", "het"], "required: --scenario"),
+]
+
+
+@pytest.mark.parametrize(("args", "message"), BAD_INPUTS)
+def test_bad_input_exits_2_with_one_line_before_any_work(tmp_path, capsys, args, message):
+    out = tmp_path / "o"
+    assert run_main([*args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert message in err, err
+    assert err.count("\n") == 1 and err.startswith("train: error: ")
+    assert not out.exists()  # no work done
+
+
+def test_resume_without_checkpoint_and_overwrite_are_refused(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert run_main(tiny_args("rowing", "het", out, 1, ("--resume",))) == 2
+    assert "--resume: no checkpoint.pt" in capsys.readouterr().err
+    assert run_main(tiny_args("rowing", "het", out, 1)) == 0
+    assert run_main(tiny_args("rowing", "het", out, 1)) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert run_main(tiny_args("rowing", "hom", out, 2, ("--resume",))) == 2
+    assert "settings differ" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- installed exe, Ctrl-C, ROS
+def test_installed_train_exits_2_on_bad_input():
+    require_workspace()
+    proc = subprocess.run([str(executable("train")), "--scenario", "rowing", "--model", "dico"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1] == "train: error: --model dico needs --snd-des X (X >= 0)"
+
+
+def _wait_rows(out: Path, n: int, proc: Proc, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if (out / "metrics.csv").is_file() and len(read_rows(out)) >= n:
+            return
+        assert proc.popen.poll() is None, "train exited early"
+        time.sleep(0.2)
+    pytest.fail(f"no {n} iterations within {timeout} s")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_writes_checkpoint_and_policies_of_the_last_complete_iteration(tmp_path, sig):
+    require_workspace()
+    out = tmp_path / "c"
+    args = tiny_args("rowing", "het", out, 10_000, ("--save-every", "100000"))
+    proc = Proc([sys.executable, "-m", "snd_monitor.learning.train", *args], log=tmp_path / "log.txt")
+    try:
+        _wait_rows(out, 2, proc, 120)
+        assert not (out / "policies").exists()  # not exported yet: --save-every is huge
+        proc.popen.send_signal(sig)
+        assert proc.popen.wait(timeout=60) == 130
+    finally:
+        proc.interrupt()
+    rows = read_rows(out)
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert state["iteration"] == len(rows) >= 2
+    assert {p.name for p in (out / "policies").iterdir()} == {f"agent_{i}.pt" for i in range(4)}
+    assert (out / "snd_over_training.png").is_file()
+    trainer = trainer_from(out)  # policies are the checkpoint's weights
+    obs = torch.randn(8, trainer.obs_dim)
+    mean, _ = load_policy(out / "policies" / "agent_2.pt")(obs.numpy())
+    with torch.no_grad():
+        np.testing.assert_allclose(mean, trainer.actor.agent_on(2, obs)[0].double().numpy(), atol=1e-6)
+
+
+def test_publish_sends_one_system_diversity_per_iteration(tmp_path):
+    require_workspace()
+    rclpy.init()
+    node = Node("test_train_listener")
+    got, values = [], []
+    node.create_subscription(SystemDiversity, "/snd", got.append, 10)
+    node.create_subscription(Float64, "/snd/value", lambda m: values.append(m.data), 10)
+    out = tmp_path / "p"
+    proc = Proc([sys.executable, "-m", "snd_monitor.learning.train",
+                 *tiny_args("rowing", "het", out, 3, ("--publish",))], log=tmp_path / "log.txt")
+    try:
+        deadline = time.monotonic() + 300
+        while proc.popen.poll() is None and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        end = time.monotonic() + 2
+        while time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        assert proc.popen.returncode == 0, (tmp_path / "log.txt").read_text()[-2000:]
+    finally:
+        proc.interrupt()
+        node.destroy_node()
+        rclpy.shutdown()
+    rows = read_rows(out)
+    # one report per iteration; the publisher waits for a matched subscriber before iteration 0, but under heavy
+    # load the reader may still discover the writer after the first sample: allow losing only that one
+    assert [m.last_step for m in got] in ([39, 79, 119], [79, 119]), [m.last_step for m in got]
+    assert values == [m.snd for m in got]
+    by_last = {int(r["frames"]) - 1: r for r in rows}
+    for msg in got:
+        row = by_last[msg.last_step]
+        assert msg.snd == float(row["snd"]) and msg.agent_ids == [f"agent_{i}" for i in range(4)]
+        assert len(msg.distance_matrix) == 16 and msg.samples == 40 * 4
+        assert abs(np.mean(np.array(msg.distance_matrix).reshape(4, 4)[np.triu_indices(4, 1)]) - msg.snd) < 1e-12
