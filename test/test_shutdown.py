@@ -67,7 +67,9 @@ def test_sigint_once_or_twice_ends_every_node_with_exit_0(signals, tmp_path, lis
             reports.clear()
             wait_for(lambda: len(reports) >= 5, 60, spin, "the team to run (5 /snd reports)")
             # every process past its imports (a Ctrl-C while Python is still importing is not a node's shutdown)
-            wait_for(lambda: "recording /snd" in procs[0].output(), 60, spin, "the recorder to subscribe")
+            recorder = procs[0]
+            wait_for(lambda: "recording /snd" in recorder.output(), 60, spin,  # noqa: B023 - waited on at once
+                     "the recorder to subscribe")
             for p in procs:
                 assert p.popen.poll() is None, f"a process died before the signal:\n{p.output()}"
             gap = 0.02 + 0.1 * rep  # second Ctrl-C at different moments of the shutdown

@@ -15,7 +15,6 @@ tested where ``launch`` is not installed. Decisions:
 from __future__ import annotations
 
 from collections.abc import Mapping
-
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,10 +23,8 @@ import yaml
 
 from sim_bridge import SCENARIOS
 
-__all__ = ["TeamPlan", "team_plan", "record_topics"]
+__all__ = ["TeamPlan", "fastdds_profile_environment", "record_topics", "team_plan"]
 
-
-@dataclass
 
 #: The package's Fast DDS profile for lossy team networks (config/fastdds_robot_team.xml, README "Multi-machine").
 FASTDDS_PROFILE = "fastdds_robot_team.xml"
@@ -47,6 +44,8 @@ def fastdds_profile_environment(environ: Mapping[str, str], config_dir: str | Pa
         return {}
     return {"FASTRTPS_DEFAULT_PROFILES_FILE": str(Path(config_dir) / FASTDDS_PROFILE)}
 
+
+@dataclass
 class TeamPlan:
     """The team as launch data.
 
