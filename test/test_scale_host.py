@@ -48,7 +48,10 @@ def run_team(tmp: Path, n: int, mode: str, steps: int, seed: int = 0, action_mod
             topics.append("/snd")
         recorder = Proc([executable("record"), "-o", bag, "--storage", "mcap", *topics], log=tmp / f"record_{mode}.log")
         procs.append(recorder)
-        common = ["-p", f"team:={team}", "-p", f"action_mode:={action_mode}", "-p", f"seed:={seed}"]
+        # evaluations are held back until the recorder (and the monitor) read them: no first step is lost
+        readers = 1 + (monitor is not None)
+        common = ["-p", f"team:={team}", "-p", f"action_mode:={action_mode}", "-p", f"seed:={seed}",
+                  "-p", f"min_evaluation_subscribers:={readers}"]
         if mode == "host":
             procs.append(Proc([executable("policy_host"), "--ros-args", "-p", f"agents:={team}",
                                "-p", f"policy_dir:={policy_dir}", *common], log=tmp / "policy_host.log"))

@@ -34,7 +34,8 @@ def test_32_robot_team_live_snd_equals_recomputation(tmp_path):
     live = json.loads((out / "summary.json").read_text())["bags"][0]["live_comparison"]
     with (out / "live_vs_recomputed.csv").open() as fh:
         rows = list(csv.DictReader(fh))
-    assert live["messages"] == len(rows) >= STEPS // EVERY - 4, live
+    # a fast team's steps arrive in bursts and a burst gives one report (rate cap), so fewer than STEPS // EVERY
+    assert live["messages"] == len(rows) >= 4, live
     exact = [r for r in rows if r["sample_set"] == "all" and r["live_samples"] == r["recomputed_samples"]]
     print(f"32-robot team: {live}")  # the exact-replay coverage, for the record (pytest -s)
     assert len(exact) == live["compared"], (live, rows[:3])

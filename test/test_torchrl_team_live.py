@@ -42,7 +42,8 @@ def test_exported_torchrl_team_live_snd_equals_the_original_actors(tmp_path):
                 (m.agent_id, m.step), np.frombuffer(m.data, np.float32).copy()), stream_qos())
         node.create_subscription(SystemDiversity, "/snd", reports.append, stream_qos())
         procs = [Proc([executable("policy_node"), "--ros-args", "-r", f"__ns:=/{a}", "-p", f"policy:={p}",
-                       "-p", f"team:={team}", "-p", "action_mode:=mean", "-p", f"obs_dim:={OBS_DIM}"],
+                       "-p", f"team:={team}", "-p", "action_mode:=mean", "-p", f"obs_dim:={OBS_DIM}",
+                       "-p", "min_evaluation_subscribers:=1"],
                       log=tmp_path / f"{a}.log") for a, p in zip(AGENTS, paths, strict=True)]
         procs.append(Proc([executable("monitor"), "--ros-args", "-p", f"agents:={team}", "-p", f"window:={WINDOW}",
                            "-p", "agent_timeout:=30.0"], log=tmp_path / "monitor.log"))
