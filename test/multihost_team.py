@@ -131,7 +131,8 @@ def run_team(lab: NetnsLab, out: Path, *, profile: Path | None, loss: float = 0.
                                  "-p", "publish_every:=5", *monitor_args])
         for i, agent in enumerate(AGENTS):
             start(agent, f"r{i}", [executable("policy_node"), "--ros-args", "-r", f"__ns:=/{agent}", "-p",
-                                   f"policy:={policies[i]}", "-p", f"team:={team}", "-p", "action_mode:=mean"])
+                                   f"policy:={policies[i]}", "-p", f"team:={team}", "-p", "action_mode:=mean",
+                                   "-p", "min_evaluation_subscribers:=2"])  # monitor + recorder read step 0
         # the sim starts when every robot subscribes; wait for the recorder too, so step 0 is in the bag
         wanted = ["/snd", *(f"/{a}/policy_evaluation" for a in AGENTS)]
         deadline = time.monotonic() + timeout / 2
